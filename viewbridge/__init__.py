@@ -1,0 +1,1 @@
+"""ViewBridge: the science side (geometry, model, losses, metrics). Imports nothing from pipeline."""
