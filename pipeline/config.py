@@ -1,0 +1,49 @@
+"""Typed-enough configuration: YAML defaults in configs/, --set overrides, a stable hash."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from pathlib import Path
+
+import yaml
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def load_config(dataset: str, path: str | None = None, overrides: tuple[str, ...] = ()) -> dict:
+    """The dataset's default config (or ``path``) with ``key.sub=value`` overrides applied."""
+    source = Path(path) if path else CONFIG_DIR / f"{dataset}.yaml"
+    if not source.is_file():
+        raise ConfigError(f"{source}: config file not found")
+    config = yaml.safe_load(source.read_text())
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key=value (e.g. pano.height=256)")
+        key, value = item.split("=", 1)
+        set_key(config, key, yaml.safe_load(value))
+    return config
+
+
+def set_key(config: dict, dotted: str, value) -> None:
+    node = config
+    *parents, last = dotted.split(".")
+    for part in parents:
+        if not isinstance(node.get(part), dict):
+            raise ConfigError(f"--set {dotted}: {part!r} is not a section of the config")
+        node = node[part]
+    if last not in node:
+        raise ConfigError(f"--set {dotted}: unknown key {last!r} (known: {', '.join(node)})")
+    node[last] = value
+
+
+def config_hash(config: dict) -> str:
+    """sha256 of the canonical JSON of the parts of the config that change shard bytes."""
+    relevant = copy.deepcopy(config)
+    relevant.pop("max_error_rate", None)
+    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()

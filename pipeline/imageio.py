@@ -1,0 +1,75 @@
+"""Decoding and encoding images, with bad input turned into :class:`BadInput` (never silent).
+
+OpenCV returns an image for a truncated JPEG (the missing part grey) and only prints a warning;
+so truncation is detected from the bytes: a JPEG must end with the EOI marker and a PNG with
+its IEND chunk.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pipeline.records import BadInput
+
+JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+PNG_SIG, PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
+
+cv2.setNumThreads(1)  # one decode per worker process; parallelism comes from Dask
+
+
+def check_complete(data: bytes, name: str) -> None:
+    """Raise BadInput unless ``data`` is a complete JPEG or PNG file."""
+    if not data:
+        raise BadInput("empty_file", f"{name}: file is empty (0 bytes)")
+    if data.startswith(JPEG_SOI):
+        if not data.rstrip(b"\x00").endswith(JPEG_EOI):
+            raise BadInput("truncated_file", f"{name}: JPEG has no end-of-image marker "
+                                             f"(truncated at {len(data)} bytes)")
+    elif data.startswith(PNG_SIG):
+        if not data.endswith(PNG_IEND):
+            raise BadInput("truncated_file", f"{name}: PNG has no IEND chunk "
+                                             f"(truncated at {len(data)} bytes)")
+    else:
+        raise BadInput("decode_error", f"{name}: not a JPEG or PNG file "
+                                       f"(starts with {data[:8]!r})")
+
+
+def decode(data: bytes, name: str, expected_hw: tuple[int, int] | None = None,
+           reduce: int = 1) -> np.ndarray:
+    """BGR uint8 image; ``reduce`` in (1, 2, 4, 8) decodes a JPEG at reduced DCT scale."""
+    check_complete(data, name)
+    flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+             8: cv2.IMREAD_REDUCED_COLOR_8}[reduce if data.startswith(JPEG_SOI) else 1]
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if image is None:
+        raise BadInput("decode_error", f"{name}: OpenCV could not decode the image")
+    if expected_hw is not None:
+        got = image.shape[:2]
+        want = tuple(-(-d // reduce) for d in expected_hw) if flags != cv2.IMREAD_COLOR \
+            else tuple(expected_hw)
+        if tuple(got) != want:
+            raise BadInput("bad_size", f"{name}: image is {got[1]} x {got[0]} px, "
+                                       f"expected {expected_hw[1]} x {expected_hw[0]}")
+    return image
+
+
+def jpeg_scale_for(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> int:
+    """Largest DCT reduction (1, 2, 4, 8) that still decodes at least the target size."""
+    for r in (8, 4, 2):
+        if src_hw[0] // r >= dst_hw[0] and src_hw[1] // r >= dst_hw[1]:
+            return r
+    return 1
+
+
+def encode(image: np.ndarray, codec: str, quality: int = 95, png_level: int = 3) -> bytes:
+    """Encode a BGR image as 'jpg' or 'png'; deterministic for the same pixels and settings."""
+    if codec == "jpg":
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    elif codec == "png":
+        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, png_level])
+    else:
+        raise ValueError(f"unknown codec {codec!r} (expected 'jpg' or 'png')")
+    if not ok:
+        raise RuntimeError(f"OpenCV failed to encode a {image.shape} image as {codec}")
+    return buf.tobytes()

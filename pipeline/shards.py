@@ -1,0 +1,99 @@
+"""Shard files: deterministic tar writing under a temporary name, atomic rename, reading back.
+
+Tars are byte-identical for the same members: fixed mtime, owner and mode, members in the order
+given (samples sorted by key, members in a fixed order within a sample).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tarfile
+import uuid
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+TAR_MTIME = 0
+
+
+class _HashingWriter(io.RawIOBase):
+    """A write-only file that hashes and counts what passes through it."""
+
+    def __init__(self, f):
+        self.f, self.sha, self.size = f, hashlib.sha256(), 0
+
+    def writable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self.size
+
+    def write(self, data) -> int:
+        self.sha.update(data)
+        self.size += len(data)
+        return self.f.write(data)
+
+
+def temp_name(path: Path) -> Path:
+    """A unique sibling name for writing ``path`` before it is complete."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def write_tar(path: Path, members: Iterable[tuple[str, bytes]]) -> tuple[int, str]:
+    """Write members to ``path`` atomically; returns (bytes, sha256)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_name(path)
+    with open(tmp, "wb") as raw:
+        hw = _HashingWriter(raw)
+        with tarfile.open(fileobj=hw, mode="w", format=tarfile.GNU_FORMAT) as tar:
+            for name, data in members:
+                info = tarfile.TarInfo(name)
+                info.size, info.mtime, info.mode = len(data), TAR_MTIME, 0o444
+                info.uid = info.gid = 0
+                info.uname = info.gname = ""
+                tar.addfile(info, io.BytesIO(data))
+        raw.flush()
+        os.fsync(raw.fileno())
+    os.replace(tmp, path)
+    return hw.size, hw.sha.hexdigest()
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """Write JSON under a temporary name and rename it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_name(path)
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def split_member(name: str) -> tuple[str, str]:
+    """('key', 'ext') of a member name; the key is everything before the first dot."""
+    key, _, ext = name.partition(".")
+    return key, ext
+
+
+def iter_samples(fileobj) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """Group a tar stream's members into (key, {ext: bytes}), in file order."""
+    key, current = None, {}
+    with tarfile.open(fileobj=fileobj, mode="r|") as tar:
+        for info in tar:
+            if not info.isfile():
+                continue
+            k, ext = split_member(info.name)
+            if k != key and key is not None:
+                yield key, current
+                current = {}
+            key = k
+            current[ext] = tar.extractfile(info).read()
+    if key is not None:
+        yield key, current
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()

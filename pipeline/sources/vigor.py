@@ -1,0 +1,191 @@
+"""The VIGOR layout (REFERENCE.md §1): label files -> samples, bad lines -> quarantine rows.
+
+Reads a local path or any fsspec URL. Label folders: ``splits__corrected/`` (preferred, with or
+without the ``__corrected`` suffix) or the original ``splits/``; or a folder the user names.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import fsspec
+
+from pipeline.records import QuarantineRow, Sample, in_validation_fold
+from viewbridge import geometry
+
+CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
+CROSS_AREA_TRAIN = ("NewYork", "Seattle")
+CROSS_AREA_TEST = ("SanFrancisco", "Chicago")
+LABEL_FILES = {"train": "same_area_balanced_train", "test": "same_area_balanced_test",
+               "all": "pano_label_balanced"}
+LABEL_FOLDERS = {"corrected": "splits__corrected", "original": "splits"}
+
+
+class LayoutError(Exception):
+    """The root does not hold the expected layout; the message says what is missing."""
+
+
+@dataclass
+class SourceIndex:
+    samples: list[Sample]
+    quarantine: list[QuarantineRow]
+    inputs: int
+    info: dict = field(default_factory=dict)
+
+
+def _join(base: str, *parts: str) -> str:
+    return "/".join([base.rstrip("/"), *parts])
+
+
+def _label_folder(fs, base: str, labels: str) -> str:
+    if labels in LABEL_FOLDERS:
+        folder = _join(base, LABEL_FOLDERS[labels])
+        if not fs.isdir(folder):
+            raise LayoutError(f"{folder}: label folder not found (labels={labels!r})")
+        return folder
+    if labels == "auto":
+        for name in ("splits__corrected", "splits"):
+            if fs.isdir(_join(base, name)):
+                return _join(base, name)
+        raise LayoutError(
+            f"{base}: no VIGOR label folder. Expected splits__corrected/<City>/ or splits/<City>/ "
+            f"holding {', '.join(v + '.txt' for v in LABEL_FILES.values())}, and <City>/panorama/, "
+            "<City>/satellite/ beside them")
+    folder = labels if "://" in labels or labels.startswith("/") else _join(base, labels)
+    if not fs.isdir(folder):
+        raise LayoutError(f"{folder}: label folder not found")
+    return folder
+
+
+def _read_label_file(fs, folder: str, name: str) -> tuple[str, list[str]] | None:
+    """(path, lines) of ``name__corrected.txt`` or ``name.txt``; None if neither exists."""
+    for candidate in (f"{name}__corrected.txt", f"{name}.txt"):
+        path = _join(folder, candidate)
+        if fs.isfile(path):
+            with fs.open(path, "rb") as f:
+                return path, f.read().decode("utf-8", errors="replace").splitlines()
+    return None
+
+
+def _parse_line(line: str):
+    """(pano_name, [(sat_name, d_row, d_col)] * 4) or raise ValueError with a reason."""
+    fields = line.split()
+    if len(fields) != 13:
+        raise ValueError(f"expected 13 whitespace-separated fields, found {len(fields)}")
+    sats = []
+    for k in range(4):
+        name, d_row, d_col = fields[1 + 3 * k: 4 + 3 * k]
+        try:
+            sats.append((name, float(d_row), float(d_col)))
+        except ValueError:
+            raise ValueError(f"non-numeric delta in {d_row!r} {d_col!r}") from None
+    pano = fields[0]
+    parts = pano.split(",")
+    if len(parts) != 4 or not pano.endswith(",.jpg"):
+        raise ValueError(f"panorama name {pano!r} is not '<panoid>,<lat>,<lon>,.jpg'")
+    float(parts[1]), float(parts[2])
+    return pano, sats
+
+
+def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
+               val_fraction: float = 0.2, split_seed: int = 0) -> SourceIndex:
+    """Build the source index of a VIGOR root (full or partial download)."""
+    fs, base = fsspec.core.url_to_fs(root)
+    if not fs.isdir(base):
+        raise LayoutError(f"{root}: dataset root not found")
+    folder = _label_folder(fs, base, labels)
+    samples: list[Sample] = []
+    quarantine: list[QuarantineRow] = []
+    inputs = 0
+    present, missing, fingerprint = [], [], hashlib.sha256()
+    for city in CITIES:
+        city_folder = _join(folder, city)
+        files = {role: _read_label_file(fs, city_folder, name) for role, name in LABEL_FILES.items()}
+        if not any(files.values()) or not fs.isdir(_join(base, city, "panorama")):
+            missing.append(city)
+            continue
+        present.append(city)
+        panos = {p.rsplit("/", 1)[-1] for p in fs.ls(_join(base, city, "panorama"), detail=False)}
+        sats = {p.rsplit("/", 1)[-1] for p in fs.ls(_join(base, city, "satellite"), detail=False)} \
+            if fs.isdir(_join(base, city, "satellite")) else set()
+        entries: dict[str, dict] = {}
+        for role in ("train", "test", "all"):
+            if files[role] is None:
+                continue
+            path, lines = files[role]
+            fingerprint.update(path.encode() + hashlib.sha256("\n".join(lines).encode()).digest())
+            seen_here: set[str] = set()
+            for lineno, line in enumerate(lines, 1):
+                if not line.strip():
+                    continue
+                where = f"{path}:{lineno}"
+                try:
+                    pano, sat_list = _parse_line(line)
+                except ValueError as err:
+                    inputs += 1
+                    quarantine.append(QuarantineRow(f"{city}:{line.split()[0] if line.split() else ''}",
+                                                    where, "bad_label_line", f"{where}: {err}"))
+                    continue
+                panoid = pano.split(",")[0]
+                key = f"{city}_{panoid}"
+                if panoid in seen_here or (role != "all" and panoid in entries
+                                           and entries[panoid].get("same_area")):
+                    inputs += 1
+                    quarantine.append(QuarantineRow(key, where, "duplicate_key",
+                                                    f"{where}: panorama {pano} is listed again"))
+                    continue
+                seen_here.add(panoid)
+                entry = entries.get(panoid)
+                if entry is None:
+                    inputs += 1
+                    entry = entries[panoid] = {"pano": pano, "sats": sat_list, "source": where}
+                if role in ("train", "test"):
+                    entry["same_area"] = role
+                else:
+                    entry["cross_area"] = True
+        for panoid, entry in entries.items():
+            key = f"{city}_{panoid}"
+            roles = {"same_area": entry.get("same_area", ""), "cross_area": ""}
+            if roles["same_area"] == "train" and in_validation_fold("same_area", split_seed, key,
+                                                                     val_fraction):
+                roles["same_area"] = "val"
+            if entry.get("cross_area"):
+                if city in CROSS_AREA_TRAIN:
+                    is_val = in_validation_fold("cross_area", split_seed, key, val_fraction)
+                    roles["cross_area"] = "val" if is_val else "train"
+                else:
+                    roles["cross_area"] = "test"
+            pano = entry["pano"]
+            _, lat, lon, _ = pano.split(",")
+            for k, (sat, d_row, d_col) in enumerate(entry["sats"][: 4 if semi_positives else 1]):
+                skey = key if k == 0 else f"{key}_sp{k}"
+                if pano not in panos:
+                    quarantine.append(QuarantineRow(skey, entry["source"], "missing_file",
+                                                    f"{_join(base, city, 'panorama', pano)}: "
+                                                    "panorama listed in the labels is missing"))
+                    continue
+                if sat not in sats:
+                    quarantine.append(QuarantineRow(skey, entry["source"], "missing_file",
+                                                    f"{_join(base, city, 'satellite', sat)}: "
+                                                    "satellite image listed in the labels is missing"))
+                    continue
+                cam_x, cam_y = geometry.vigor_delta_to_camera_px(d_row, d_col)
+                samples.append(Sample(
+                    key=skey, city=city, pano_path=_join(base, city, "panorama", pano),
+                    sat_path=_join(base, city, "satellite", sat), pano_name=pano, sat_name=sat,
+                    lat=float(lat), lon=float(lon), cam_x_src=float(cam_x), cam_y_src=float(cam_y),
+                    src_gsd=geometry.VIGOR_GSD[city], yaw=0.0, roles=roles, source=entry["source"],
+                    sat_index=k))
+            inputs += (min(len(entry["sats"]), 4) - 1) if semi_positives else 0
+    if not present:
+        raise LayoutError(f"{root}: none of the VIGOR cities {', '.join(CITIES)} has labels under "
+                          f"{folder} and images under <root>/<City>/panorama/")
+    protocols_missing = []
+    if not set(CROSS_AREA_TRAIN) & set(present):
+        protocols_missing += ["cross_area/train", "cross_area/val"]
+    if not set(CROSS_AREA_TEST) & set(present):
+        protocols_missing.append("cross_area/test")
+    info = {"root": root, "label_folder": folder, "cities": present, "missing_cities": missing,
+            "missing_splits": protocols_missing, "split_fingerprint": fingerprint.hexdigest()}
+    return SourceIndex(samples, quarantine, inputs, info)

@@ -1,0 +1,1 @@
+"""Transformations, arrays in and arrays out: no files, no Dask."""

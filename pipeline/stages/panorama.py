@@ -1,0 +1,23 @@
+"""The aligned panorama: north at the centre column, at the model size."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from viewbridge import geometry
+
+
+def align_panorama(image: np.ndarray, yaw_deg: float, size_hw: tuple[int, int]):
+    """Roll a panorama of heading ``yaw_deg`` to north-aligned, then resize (area interpolation).
+
+    Returns the image and its remaining heading (the sub-column part of the yaw, degrees).
+    """
+    width = image.shape[1]
+    shift = geometry.roll_columns_for_yaw(yaw_deg, width)
+    if shift:
+        image = np.roll(image, shift, axis=1)
+    residual = geometry.yaw_after_roll(yaw_deg, shift, width)
+    if image.shape[:2] != tuple(size_hw):
+        image = cv2.resize(image, (size_hw[1], size_hw[0]), interpolation=cv2.INTER_AREA)
+    return image, residual

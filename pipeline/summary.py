@@ -1,0 +1,29 @@
+"""The end-of-job summary a person reads."""
+
+from __future__ import annotations
+
+
+def format_summary(result, dataset: str) -> str:
+    c = result.counts
+    rate = result.info.get("processed_samples", 0) / max(result.seconds, 1e-9)
+    lines = [
+        f"prepare {dataset}: {c['written']} written, {c['quarantined']} quarantined, "
+        f"{c['input']} input",
+        f"  shards: {result.shards_done} built, {result.shards_kept} kept from an earlier run",
+        f"  bytes:  {result.bytes_written / 1e6:.1f} MB in shards",
+        f"  time:   {result.seconds:.1f} s ({rate:.1f} samples/s over the samples processed now)",
+    ]
+    if result.by_reason:
+        lines.append("  quarantined by reason:")
+        width = max(len(r) for r in result.by_reason)
+        lines += [f"    {r:<{width}}  {n}" for r, n in result.by_reason.items()]
+    if result.info.get("missing_cities"):
+        lines.append(f"  absent cities: {', '.join(result.info['missing_cities'])}")
+    if result.info.get("missing_splits"):
+        lines.append(f"  absent protocol splits: {', '.join(result.info['missing_splits'])}")
+    if result.manifest_path:
+        lines.append(f"  manifest: {result.manifest_path}")
+    else:
+        lines.append(f"  NO MANIFEST: error rate {result.info['error_rate']:.1%} is above "
+                     "max_error_rate; see quarantine.parquet")
+    return "\n".join(lines)
