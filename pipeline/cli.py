@@ -74,3 +74,61 @@ def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labe
     click.echo(format_summary(result, dataset))
     if result.manifest_path is None:
         sys.exit(1)
+
+
+@main.command()
+@click.argument("manifest")
+@click.option("--no-decode", is_flag=True, help="Check sizes and checksums only.")
+def verify(manifest: str, no_decode: bool) -> None:
+    """Check a dataset's checksums, counts, schema, and that every sample decodes."""
+    from pipeline.manifest import ManifestError
+    from pipeline.verify import verify as run_verify
+
+    try:
+        report = run_verify(manifest, decode=not no_decode, progress=True)
+    except ManifestError as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(f"verify: {report.shards} shards, {report.samples} samples, "
+               f"{report.bytes / 1e6:.1f} MB")
+    if not report.ok:
+        click.echo(f"FAILED: {len(report.problems)} problem(s); first: {report.problems[0]}", err=True)
+        for p in report.problems[1:10]:
+            click.echo(f"  also: {p}", err=True)
+        sys.exit(1)
+    click.echo("OK")
+
+
+@main.command()
+@click.argument("manifest")
+@click.option("--key", default=None, help="Sample key (default: the first in the index).")
+@click.option("--out", "out_png", required=True, help="PNG to write.")
+def inspect(manifest: str, key: str | None, out_png: str) -> None:
+    """Draw one sample: panorama with compass marks, satellite crop with camera and north."""
+    from pipeline.inspect_sample import inspect_images
+
+    if key is None:
+        import fsspec
+        import pyarrow.parquet as pq
+
+        from pipeline.manifest import shard_url
+
+        with fsspec.open(shard_url(manifest, "index.parquet"), "rb") as f:
+            key = pq.read_table(f, columns=["key"])["key"][0].as_py()
+    try:
+        meta = inspect_images(manifest, key, out_png)
+    except KeyError as err:
+        raise click.ClickException(str(err.args[0])) from None
+    click.echo(f"inspect: {key} ({meta['city']}) -> {out_png}")
+
+
+@main.command()
+@click.option("--out", default="demo", show_default=True, type=click.Path(file_okay=False))
+@click.option("--panoramas", default=60, show_default=True)
+@click.option("--workers", default=2, show_default=True)
+def demo(out: str, panoramas: int, workers: int) -> None:
+    """Synthesize a world, prepare it, verify it, and draw a sample (the main job, end to end)."""
+    from pathlib import Path
+
+    from pipeline.demo import run_demo
+
+    run_demo(Path(out), panoramas, workers)

@@ -1,0 +1,94 @@
+"""`pipeline inspect`: one sample as a picture a person can check at a glance."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import cv2
+import fsspec
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline.codecs import decode_member
+from pipeline.manifest import load_manifest, shard_url
+from pipeline.shards import iter_samples
+from viewbridge import geometry
+
+COMPASS = {"N": 0.0, "E": 90.0, "S": 180.0, "W": -90.0}
+YELLOW, RED, GREEN, WHITE = (0, 255, 255), (0, 0, 255), (0, 200, 0), (255, 255, 255)
+
+
+def read_sample(manifest_url: str, key: str) -> tuple[dict, dict]:
+    """(manifest, {ext: decoded member}) of one sample from every stage's shard."""
+    manifest = load_manifest(manifest_url)
+    with fsspec.open(shard_url(manifest_url, "index.parquet"), "rb") as f:
+        index = pq.read_table(f, columns=["key", "shard"])
+    hit = index.filter(pc.equal(index["key"], key))
+    if hit.num_rows == 0:
+        raise KeyError(f"{key!r} is not in {manifest_url} (see index.parquet for the keys)")
+    name = hit["shard"][0].as_py().rsplit("/", 1)[-1]
+    sample: dict = {}
+    for shard in manifest["shards"]:
+        if shard["url"].rsplit("/", 1)[-1] != name:
+            continue
+        with fsspec.open(shard_url(manifest_url, shard["url"]), "rb") as f:
+            for k, members in iter_samples(io.BytesIO(f.read())):
+                if k == key:
+                    sample.update({ext: decode_member(ext, d) for ext, d in members.items()})
+    return manifest, sample
+
+
+def draw_panorama(pano: np.ndarray, yaw: float) -> np.ndarray:
+    """The panorama with N/E/S/W marked where those azimuths fall."""
+    out = pano.copy()
+    h, w = out.shape[:2]
+    for label, az in COMPASS.items():
+        x, _ = geometry.angles_to_pano_pixel(az, 0.0, w, h, yaw)
+        xi = int(x)
+        cv2.line(out, (xi, 0), (xi, h - 1), RED if label == "N" else YELLOW, 2)
+        cv2.putText(out, label, (min(xi + 4, w - 30), 30), cv2.FONT_HERSHEY_SIMPLEX, 1.0,
+                    RED if label == "N" else YELLOW, 2, cv2.LINE_AA)
+    cv2.line(out, (0, h // 2), (w - 1, h // 2), WHITE, 1)  # horizon
+    return out
+
+
+def draw_satellite(sat: np.ndarray, meta: dict) -> np.ndarray:
+    """The crop with the camera, its heading, the valid box and a north arrow."""
+    out = sat.copy()
+    s = out.shape[0]
+    x0, y0, x1, y1 = (meta[f"sat_valid_{k}"] for k in ("x0", "y0", "x1", "y1"))
+    cv2.rectangle(out, (int(x0), int(y0)), (int(x1) - 1, int(y1) - 1), WHITE, 1)
+    cam = (int(round(meta["cam_x"] - 0.5)), int(round(meta["cam_y"] - 0.5)))
+    cv2.circle(out, cam, max(s // 60, 4), RED, -1)
+    heading = math.radians(meta["yaw"])
+    tip = (int(cam[0] + s / 8 * math.sin(heading)), int(cam[1] - s / 8 * math.cos(heading)))
+    cv2.arrowedLine(out, cam, tip, RED, 2, tipLength=0.3)
+    cv2.arrowedLine(out, (s - 30, 60), (s - 30, 15), WHITE, 3, tipLength=0.4)
+    cv2.putText(out, "N", (s - 38, 80), cv2.FONT_HERSHEY_SIMPLEX, 0.7, WHITE, 2, cv2.LINE_AA)
+    return out
+
+
+def compose(panel_top: np.ndarray, panels: list[np.ndarray], caption: str) -> np.ndarray:
+    """Stack a wide panel over a row of square panels, with a caption line."""
+    width = max(panel_top.shape[1], sum(p.shape[1] for p in panels))
+    rows = [np.pad(panel_top, ((0, 0), (0, width - panel_top.shape[1]), (0, 0)))]
+    row = np.concatenate(panels, axis=1) if panels else np.zeros((0, width, 3), np.uint8)
+    rows.append(np.pad(row, ((0, 0), (0, width - row.shape[1]), (0, 0))))
+    bar = np.full((36, width, 3), 32, np.uint8)
+    cv2.putText(bar, caption, (8, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
+    return np.concatenate([bar] + rows, axis=0)
+
+
+def inspect_images(manifest_url: str, key: str, out_png: str) -> dict:
+    """Write the picture of one images-stage sample; returns its metadata."""
+    _, sample = read_sample(manifest_url, key)
+    meta = sample["json"]
+    sat = next(v for k, v in sample.items() if k.startswith("sat."))
+    caption = (f"{key}  cam=({meta['cam_x']:.1f}, {meta['cam_y']:.1f}) px  gsd={meta['gsd']} m/px  "
+               f"yaw={meta['yaw']:.1f} deg")
+    picture = compose(draw_panorama(sample["pano.jpg"], meta["yaw"]), [draw_satellite(sat, meta)],
+                      caption)
+    cv2.imwrite(out_png, picture)
+    return meta

@@ -1,0 +1,91 @@
+"""Shared fixtures: one synthetic VIGOR world per test session, and helpers to run the job."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import load_config
+from pipeline.jobs import prepare
+from pipeline.sources.vigor import read_vigor
+from pipeline.synth.vigor_layout import write_vigor_world
+
+SMALL = ("shard_size=3", "pano.height=128", "pano.width=256", "sat.size=128", "sat.gsd=0.6")
+
+
+@pytest.fixture(scope="session")
+def vigor_world(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("vigor_world")
+    write_vigor_world(root, panoramas=32, seed=0, workers=2)
+    return root
+
+
+@pytest.fixture(scope="session")
+def truth(vigor_world) -> dict:
+    return json.loads((vigor_world / "_synth" / "truth.json").read_text())
+
+
+@pytest.fixture
+def world_copy(vigor_world, tmp_path) -> Path:
+    """A private copy of the world that a test may corrupt."""
+    dst = tmp_path / "world"
+    shutil.copytree(vigor_world, dst)
+    return dst
+
+
+def small_config(*extra: str) -> dict:
+    return load_config("vigor", overrides=SMALL + extra)
+
+
+def run_prepare(root: Path, out: Path, config: dict | None = None, workers: int = 2, **kw):
+    config = config or small_config()
+    source = read_vigor(str(root), config["labels"], config["semi_positives"],
+                        config["val_fraction"], config["split_seed"])
+    return prepare(source, config, out, workers=workers, progress=False, **kw)
+
+
+def shard_bytes(out: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted((out / "shards").rglob("*.tar"))}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def dask_cluster():
+    """A real `dask scheduler` and two `dask worker` processes on 127.0.0.1."""
+    from dask.distributed import Client
+
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    bindir = Path(sys.executable).parent
+    procs = [subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port",
+                               str(port), "--no-dashboard"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)]
+    time.sleep(1.0)
+    for _ in range(2):
+        procs.append(subprocess.Popen([str(bindir / "dask"), "worker", address, "--nthreads", "1",
+                                       "--no-dashboard"], stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))
+    try:
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(2, timeout=60)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()

@@ -1,0 +1,137 @@
+"""Bad input becomes a quarantine row with a stable reason naming the file; counts add up."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.sources.vigor import LayoutError, read_vigor
+from tests.conftest import run_prepare
+
+LABELS = "splits__corrected"
+
+
+def _label_file(root: Path, city: str, name: str = "same_area_balanced_train") -> Path:
+    return root / LABELS / city / f"{name}__corrected.txt"
+
+
+def _lines(path: Path) -> list[str]:
+    return path.read_text().splitlines()
+
+
+def _write(path: Path, lines: list[str]) -> None:
+    path.write_text("\n".join(lines))
+
+
+def _pano(root: Path, line: str) -> Path:
+    city = next(c for c in ("NewYork", "Seattle", "SanFrancisco", "Chicago")
+                if (root / c / "panorama" / line.split()[0]).exists())
+    return root / city / "panorama" / line.split()[0]
+
+
+@pytest.fixture
+def corrupted(world_copy):
+    """One input per reason code; returns (root, {key or source fragment: reason})."""
+    root = world_copy
+    expect = {}
+    train = _label_file(root, "Chicago")
+    lines = _lines(train)
+    # truncated JPEG
+    p = _pano(root, lines[0])
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    expect[f"Chicago_{lines[0].split(',')[0]}"] = ("truncated_file", p.name)
+    # zero-byte panorama
+    p = _pano(root, lines[1])
+    p.write_bytes(b"")
+    expect[f"Chicago_{lines[1].split(',')[0]}"] = ("empty_file", p.name)
+    # not an image
+    p = _pano(root, lines[2])
+    p.write_bytes(b"<html>not a jpeg</html>")
+    expect[f"Chicago_{lines[2].split(',')[0]}"] = ("decode_error", p.name)
+    # unexpected size
+    p = _pano(root, lines[3])
+    cv2.imwrite(str(p), np.zeros((512, 1024, 3), np.uint8))
+    expect[f"Chicago_{lines[3].split(',')[0]}"] = ("bad_size", p.name)
+    ny = _label_file(root, "NewYork")
+    ny_lines = _lines(ny)
+    # missing panorama
+    p = _pano(root, ny_lines[0])
+    p.unlink()
+    expect[f"NewYork_{ny_lines[0].split(',')[0]}"] = ("missing_file", p.name)
+    # missing positive satellite (the tile may be shared: remove it for every line that uses it)
+    sat = ny_lines[1].split()[1]
+    (root / "NewYork" / "satellite" / sat).unlink()
+    for ln in _lines(root / LABELS / "NewYork" / "pano_label_balanced__corrected.txt"):
+        if ln.split()[1] == sat:
+            expect.setdefault(f"NewYork_{ln.split(',')[0]}", ("missing_file", sat))
+    # malformed label lines and a duplicate panorama, appended to Seattle's train file
+    sea = _label_file(root, "Seattle")
+    sea_lines = _lines(sea)
+    short = " ".join(sea_lines[0].split()[:9])
+    bad_delta = sea_lines[0].split()
+    bad_delta[2] = "north"
+    bad_delta[0] = "Zz" + bad_delta[0][2:]
+    _write(sea, sea_lines + [short, " ".join(bad_delta), sea_lines[1]])
+    n = len(sea_lines)
+    expect[f"{sea}:{n + 1}"] = ("bad_label_line", "13 whitespace-separated fields")
+    expect[f"{sea}:{n + 2}"] = ("bad_label_line", "non-numeric delta")
+    expect[f"{sea}:{n + 3}"] = ("duplicate_key", sea_lines[1].split()[0])
+    return root, expect
+
+
+def test_each_reason_is_quarantined_and_counts_reconcile(corrupted, tmp_path):
+    root, expect = corrupted
+    out = tmp_path / "out"
+    result = run_prepare(root, out)
+    rows = pq.read_table(out / "quarantine.parquet").to_pylist()
+    for target, (reason, named) in expect.items():
+        match = [r for r in rows if r["key"] == target or r["source"] == target]
+        assert match, f"no quarantine row for {target}"
+        assert match[0]["reason"] == reason
+        assert named in match[0]["detail"]
+    assert {r["reason"] for r in rows} == {"truncated_file", "empty_file", "decode_error", "bad_size",
+                                           "missing_file", "bad_label_line", "duplicate_key"}
+    c = result.counts
+    assert c["input"] == c["written"] + c["quarantined"]
+    assert c["quarantined"] == len(rows) == len(expect)
+    assert c["input"] == 32 + 3  # 32 panoramas + 2 malformed lines + 1 duplicate line
+    assert sum(result.by_reason.values()) == c["quarantined"]
+    assert pq.read_table(out / "index.parquet").num_rows == c["written"]
+
+
+def test_max_error_rate_fails_the_job_without_a_manifest(corrupted, tmp_path):
+    root, _ = corrupted
+    out = tmp_path / "out"
+    cmd = [str(Path(sys.executable).parent / "pipeline"), "prepare", "--dataset", "vigor", "--root",
+           str(root), "--out", str(out), "--workers", "1", "--no-progress", "--max-error-rate", "0.05",
+           "--set", "pano.height=128", "--set", "pano.width=256", "--set", "sat.size=128"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1
+    assert "NO MANIFEST" in run.stdout and "truncated_file" in run.stdout
+    assert not (out / "manifest.json").exists()
+    assert (out / "quarantine.parquet").exists()
+
+
+def test_wrong_root_says_what_is_expected(tmp_path):
+    with pytest.raises(LayoutError, match="splits__corrected/<City>/ or splits/<City>/"):
+        read_vigor(str(tmp_path))
+    with pytest.raises(LayoutError, match="dataset root not found"):
+        read_vigor(str(tmp_path / "nope"))
+
+
+def test_partial_download_prepares_what_is_there(world_copy, tmp_path):
+    for city in ("SanFrancisco", "Chicago"):
+        shutil.rmtree(world_copy / city)
+    result = run_prepare(world_copy, tmp_path / "out")
+    assert result.info["missing_cities"] == ["SanFrancisco", "Chicago"]
+    assert result.info["missing_splits"] == ["cross_area/test"]
+    assert result.counts["written"] == 16
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["splits"]["cross_area/test"] == []
+    assert manifest["source"]["missing_cities"] == ["SanFrancisco", "Chicago"]

@@ -1,0 +1,56 @@
+"""The synthetic world is written in VIGOR's exact layout, and its labels are Web Mercator's."""
+
+import re
+
+import cv2
+import pytest
+
+from viewbridge import geometry
+
+PANO_RE = re.compile(r"^[A-Za-z0-9_-]{22},-?\d+\.\d{6},-?\d+\.\d{6},\.jpg$")
+SAT_RE = re.compile(r"^satellite_-?\d+\.\d+_-?\d+\.\d+\.png$")
+
+
+def test_layout_file_names_and_sizes(vigor_world):
+    for city in ("NewYork", "Seattle", "SanFrancisco", "Chicago"):
+        panos = sorted((vigor_world / city / "panorama").iterdir())
+        sats = sorted((vigor_world / city / "satellite").iterdir())
+        assert panos and sats
+        assert all(PANO_RE.match(p.name) for p in panos)
+        assert all(SAT_RE.match(s.name) for s in sats)
+        assert cv2.imread(str(panos[0])).shape == (1024, 2048, 3)
+        assert cv2.imread(str(sats[0])).shape == (640, 640, 3)
+        for folder, suffix in (("splits", ""), ("splits__corrected", "__corrected")):
+            base = vigor_world / folder / city
+            for name in ("same_area_balanced_train", "same_area_balanced_test", "pano_label_balanced"):
+                text = (base / f"{name}{suffix}.txt").read_text()
+                assert not text.endswith("\n")  # like VIGOR: no trailing newline
+                assert all(len(line.split()) == 13 for line in text.splitlines())
+            assert (base / "satellite_list.txt").is_file()
+
+
+def test_labels_agree_with_true_camera(vigor_world, truth):
+    cams = {p["panoid"]: p for p in truth["panoramas"]}
+    lines = (vigor_world / "splits__corrected" / "Chicago" / "pano_label_balanced__corrected.txt")
+    for line in lines.read_text().splitlines():
+        f = line.split()
+        cam = cams[f[0].split(",")[0]]
+        for k in range(4):
+            name, d_row, d_col = f[1 + 3 * k], float(f[2 + 3 * k]), float(f[3 + 3 * k])
+            lat, lon = (float(v) for v in name[len("satellite_"):-len(".png")].split("_"))
+            true_row, true_col = geometry.mercator_delta(cam["lat"], cam["lon"], lat, lon)
+            assert d_row == pytest.approx(true_row, abs=0.5)
+            assert d_col == pytest.approx(true_col, abs=0.5)
+        assert abs(float(f[2])) <= 200 and abs(float(f[3])) <= 200  # positive: camera near centre
+
+
+def test_same_seed_same_world(vigor_world, tmp_path):
+    from pipeline.synth.vigor_layout import write_vigor_world
+
+    write_vigor_world(tmp_path, panoramas=4, seed=0, workers=1, cities=("Chicago",))
+    write_vigor_world(tmp_path / "again", panoramas=4, seed=0, workers=1, cities=("Chicago",))
+    a = sorted(p.name for p in (tmp_path / "Chicago" / "panorama").iterdir())
+    b = sorted(p.name for p in (tmp_path / "again" / "Chicago" / "panorama").iterdir())
+    assert a == b
+    assert (tmp_path / "Chicago" / "panorama" / a[0]).read_bytes() == \
+        (tmp_path / "again" / "Chicago" / "panorama" / a[0]).read_bytes()
