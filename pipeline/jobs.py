@@ -46,7 +46,8 @@ class PrepareResult:
     counts: dict
     by_reason: dict
     bytes_written: int
-    seconds: float
+    seconds: float  # running the shard tasks (cluster start-up excluded)
+    startup_seconds: float
     shards_done: int
     shards_kept: int
     info: dict = field(default_factory=dict)
@@ -122,12 +123,19 @@ def dask_client(workers: int, scheduler: str | None):
     logging.getLogger("distributed").setLevel(logging.ERROR)
     if scheduler:
         with Client(scheduler, timeout="30s") as client:
+            client.run(warm_worker)
             yield client
         return
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                       dashboard_address=":0" if _has_bokeh() else None,
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        client.run(warm_worker)
         yield client
+
+
+def warm_worker() -> None:
+    """Import the task's modules once per worker, before any task is timed or run."""
+    import pipeline.sample_builder  # noqa: F401  (pulls in OpenCV, fsspec and the stages)
 
 
 def _has_bokeh() -> bool:
@@ -181,15 +189,16 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
     plans = plan_shards(source_index.samples, int(config["shard_size"]))
     kept = {p.name: m for p in plans if (m := load_committed(out, IMAGES, p, chash))}
     todo = [p for p in plans if p.name not in kept]
-    start = time.perf_counter()
     markers = dict(kept)
+    started = ready = time.perf_counter()
     if todo:
         with dask_client(workers, scheduler) as client:
+            ready = time.perf_counter()
             if on_client:
                 on_client(client)
             for m in run_tasks(client, todo, config, out, chash, progress):
                 markers[m["name"]] = m
-    seconds = time.perf_counter() - start
+    seconds = time.perf_counter() - ready
     remove_temp_files(out)
     ordered = [markers[p.name] for p in plans]
     quarantine = [q.__dict__ for q in source_index.quarantine] + [
@@ -208,7 +217,8 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
         manifest_file = out / "manifest.json"
         write_json_atomic(manifest_file, manifest)
     return PrepareResult(manifest_file, counts, by_reason,
-                         sum(m["bytes"] for m in ordered), seconds, len(todo), len(kept),
+                         sum(m["bytes"] for m in ordered), seconds, ready - started, len(todo),
+                         len(kept),
                          {**source_index.info, "error_rate": rate,
                           "processed_samples": sum(len(p.samples) for p in todo)})
 

@@ -11,7 +11,8 @@ def format_summary(result, dataset: str) -> str:
         f"{c['input']} input",
         f"  shards: {result.shards_done} built, {result.shards_kept} kept from an earlier run",
         f"  bytes:  {result.bytes_written / 1e6:.1f} MB in shards",
-        f"  time:   {result.seconds:.1f} s ({rate:.1f} samples/s over the samples processed now)",
+        f"  time:   {result.seconds:.1f} s processing ({rate:.1f} samples/s) "
+        f"+ {result.startup_seconds:.1f} s cluster start-up",
     ]
     if result.by_reason:
         lines.append("  quarantined by reason:")
