@@ -11,6 +11,7 @@ import jsonschema
 
 import pipeline
 from pipeline.records import SPLIT_NAMES
+from pipeline.remote import check_relative_url
 
 FORMAT = "viewbridge-shards/1"
 SCHEMA_PATH = Path(__file__).resolve().parents[1] / "manifests" / "manifest.schema.json"
@@ -65,8 +66,12 @@ def _in_split(group: str, split: str) -> bool:
     return f"-{tag}_{role}" in f"-{group.split('-', 1)[1]}"
 
 
-def load_manifest(url: str) -> dict:
-    """Read and schema-check a manifest from a path or fsspec URL."""
+def load_manifest(url: str, allow_unsafe: bool = False) -> dict:
+    """Read and schema-check a manifest from a path or fsspec URL.
+
+    Shard URLs must be relative to the manifest and stay inside its folder (no ``pipe:``, no
+    absolute paths, no ``..``) unless ``allow_unsafe``.
+    """
     try:
         with fsspec.open(url, "rb") as f:
             manifest = json.loads(f.read())
@@ -75,7 +80,12 @@ def load_manifest(url: str) -> dict:
                             "manifest.json is written)") from None
     except json.JSONDecodeError as err:
         raise ManifestError(f"{url}: not valid JSON ({err})") from None
-    validate(manifest, url)
+    checked = json.loads(json.dumps(manifest))
+    for shard in checked.get("shards", []) if isinstance(checked.get("shards"), list) else []:
+        if not allow_unsafe and isinstance(shard, dict) and "url" in shard:
+            check_relative_url(str(shard["url"]), url)
+        shard["url"] = "checked.tar"
+    validate(checked, url)
     return manifest
 
 

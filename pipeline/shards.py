@@ -15,6 +15,8 @@ import uuid
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from webdataset.tariterators import group_by_keys, tar_file_expander
+
 TAR_MTIME = 0
 
 
@@ -74,21 +76,17 @@ def split_member(name: str) -> tuple[str, str]:
     return key, ext
 
 
-def iter_samples(fileobj) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Group a tar stream's members into (key, {ext: bytes}), in file order."""
-    key, current = None, {}
-    with tarfile.open(fileobj=fileobj, mode="r|") as tar:
-        for info in tar:
-            if not info.isfile():
-                continue
-            k, ext = split_member(info.name)
-            if k != key and key is not None:
-                yield key, current
-                current = {}
-            key = k
-            current[ext] = tar.extractfile(info).read()
-    if key is not None:
-        yield key, current
+def iter_samples(fileobj, url: str = "", select=None) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """Group a tar stream's members into (key, {ext: bytes}), in file order (webdataset's reader).
+
+    ``select(ext)`` keeps only the members it accepts; the others are skipped without copying.
+    """
+    files = tar_file_expander([{"url": url, "stream": fileobj}],
+                              select_files=(lambda name: select(split_member(name)[1])) if select else None)
+    for sample in group_by_keys(files, lcase=False):
+        key = sample.pop("__key__")
+        sample.pop("__url__", None)
+        yield key, sample
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:

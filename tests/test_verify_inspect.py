@@ -9,7 +9,8 @@ from pathlib import Path
 import cv2
 import pytest
 
-from pipeline.manifest import ManifestError, load_manifest
+from pipeline.manifest import load_manifest
+from pipeline.remote import UnsafeManifestError
 from pipeline.verify import verify
 from tests.conftest import run_prepare
 
@@ -57,12 +58,12 @@ def test_truncated_shard_is_caught(damaged):
     assert not report.ok and shard in report.problems[0] and "bytes" in report.problems[0]
 
 
-def test_manifest_schema_refuses_pipe_and_escaping_urls(damaged):
+def test_manifest_refuses_pipe_and_escaping_urls(damaged):
     manifest = json.loads((damaged / "manifest.json").read_text())
     for bad in ("pipe:curl http://x/a.tar", "../elsewhere/a.tar", "/etc/a.tar"):
         manifest["shards"][0]["url"] = bad
         (damaged / "manifest.json").write_text(json.dumps(manifest))
-        with pytest.raises(ManifestError, match="schema violation at shards/0/url"):
+        with pytest.raises(UnsafeManifestError, match="refused"):
             load_manifest(str(damaged / "manifest.json"))
 
 

@@ -1,0 +1,110 @@
+"""Fetching shards from any fsspec URL: safety checks, retries, checksums, a bounded cache."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from pathlib import Path
+
+import fsspec
+
+from pipeline.shards import temp_name
+
+TRANSIENT = (OSError, TimeoutError, ConnectionError)
+
+
+class UnsafeManifestError(ValueError):
+    """A manifest names something other than data (a command, a path outside the dataset)."""
+
+
+class ShardChecksumError(IOError):
+    """A shard's bytes do not match its manifest entry."""
+
+
+def check_relative_url(url: str, manifest_url: str) -> None:
+    """Refuse `pipe:` URLs, absolute paths, other schemes and `..` escapes in a manifest."""
+    if url.startswith("pipe:"):
+        raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} is a shell command (pipe:); "
+                                  "refused (pass allow_unsafe=True to run it)")
+    if "://" in url or url.startswith("/") or url.startswith("~"):
+        raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} is not relative to the "
+                                  "manifest; refused (pass allow_unsafe=True to follow it)")
+    if ".." in url.split("/"):
+        raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} escapes the dataset folder "
+                                  "with '..'; refused (pass allow_unsafe=True to follow it)")
+
+
+def with_retries(fn, what: str, attempts: int = 4, base_delay: float = 0.2):
+    """Call ``fn`` retrying transient I/O errors with exponential backoff."""
+    for attempt in range(attempts):
+        try:
+            return fn()
+        except FileNotFoundError:
+            raise
+        except TRANSIENT as err:
+            if attempt == attempts - 1:
+                raise OSError(f"{what}: failed after {attempts} attempts: {err}") from err
+            time.sleep(base_delay * 2**attempt)
+    raise AssertionError("unreachable")
+
+
+def read_url(url: str) -> bytes:
+    def once() -> bytes:
+        with fsspec.open(url, "rb") as f:
+            return f.read()
+
+    return with_retries(once, url)
+
+
+def is_local(url: str) -> bool:
+    return "://" not in url or url.startswith("file://")
+
+
+class ShardCache:
+    """Content-addressed local copies of verified shards, evicted oldest-first past a size bound."""
+
+    def __init__(self, folder: str | Path, max_bytes: int | None = None):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.max_bytes = max_bytes
+
+    def path(self, sha256: str) -> Path:
+        return self.folder / f"{sha256}.tar"
+
+    def get(self, url: str, sha256: str, nbytes: int) -> Path:
+        path = self.path(sha256)
+        if path.is_file() and path.stat().st_size == nbytes:
+            os.utime(path)
+            return path
+        data = fetch_verified(url, sha256, nbytes)
+        tmp = temp_name(path)
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+        self.evict(keep=path)
+        return path
+
+    def evict(self, keep: Path) -> None:
+        if self.max_bytes is None:
+            return
+        files = sorted(self.folder.glob("*.tar"), key=lambda p: p.stat().st_mtime)
+        total = sum(p.stat().st_size for p in files)
+        for p in files:
+            if total <= self.max_bytes:
+                break
+            if p != keep:
+                total -= p.stat().st_size
+                p.unlink(missing_ok=True)
+
+
+def fetch_verified(url: str, sha256: str, nbytes: int) -> bytes:
+    """The shard's bytes, checked against size and sha256 (one re-fetch on mismatch)."""
+    for _ in range(2):
+        data = read_url(url)
+        if len(data) == nbytes and hashlib.sha256(data).hexdigest() == sha256:
+            return data
+        if is_local(url):
+            break
+    got = hashlib.sha256(data).hexdigest()
+    raise ShardChecksumError(f"{url}: corrupted shard: {len(data)} bytes with sha256 {got[:16]}..., "
+                             f"manifest expects {nbytes} bytes with sha256 {sha256[:16]}...")

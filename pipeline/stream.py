@@ -1,0 +1,400 @@
+"""Streaming loaders: a manifest URL and a split name -> batches of tensors for the model.
+
+Every sample of the split is seen exactly once per epoch across all ranks and workers: the
+epoch's shard order (seeded by seed and epoch) defines a sequence of N sample positions; rank r
+reads positions [r L, (r + 1) L) with L = ceil(N / world) (``even="pad"``: the last ranks wrap
+around and repeat at most world - 1 samples, flagged in ``batch["is_pad"]``) or L = N // world
+(``even="drop"``: at most world - 1 samples are left out). Each rank's range is cut into
+contiguous worker ranges; workers shuffle in a seeded buffer and batch. So every rank yields the
+same number of batches (DDP never hangs), and the order depends only on (seed, epoch).
+Resuming from ``state_dict()`` replays the deterministic stream without decoding what was
+already consumed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from webdataset.filters import _shuffle
+
+from pipeline.codecs import decode_member
+from pipeline.manifest import load_manifest, shard_url
+from pipeline.remote import ShardCache, check_relative_url, fetch_verified
+from pipeline.shards import iter_samples
+from viewbridge import geometry
+
+# Stream field -> the tar member extensions that can hold it.
+FIELD_MEMBERS = {
+    "pano": ("pano.jpg",),
+    "sat": ("sat.png", "sat.jpg"),
+    "meta": ("json",),
+    "grd_dino": ("grd_dino.npy",),
+    "sat_dino": ("sat_dino.npy",),
+    "height": ("height.npy",),
+}
+ORIENTATIONS = ("known", "unknown")
+
+
+class StreamError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    manifest_url: str
+    split: str
+    fields: tuple[str, ...] = ("pano", "sat", "meta")
+    batch_size: int = 24
+    shuffle: bool = True
+    seed: int = 0
+    orientation: str = "known"  # known | unknown | a limit in degrees such as "20" (+-20 deg)
+    even: str = "pad"  # pad | drop
+    shuffle_buffer: int = 256
+    cache_dir: str | None = None
+    cache_bytes: int | None = None
+    allow_unsafe: bool = False
+
+
+@dataclass
+class ShardRef:
+    name: str
+    count: int  # samples complete in every requested stage
+    urls: dict[str, tuple[str, str, int]]  # stage -> (url, sha256, bytes)
+    skip_keys: frozenset = field(default_factory=frozenset)
+
+
+def yaw_limit(orientation: str) -> float:
+    """Maximum |yaw change| in degrees for an orientation setting (0: known, 180: unknown)."""
+    if orientation == "known":
+        return 0.0
+    if orientation == "unknown":
+        return 180.0
+    try:
+        return float(orientation)
+    except ValueError:
+        raise StreamError(f"orientation {orientation!r}: expected known, unknown or a limit in "
+                          "degrees such as 20 or 30") from None
+
+
+def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]:
+    """(manifest, shards of the split in manifest order, field -> member extension)."""
+    manifest = load_manifest(config.manifest_url, allow_unsafe=config.allow_unsafe)
+    if config.split not in manifest["splits"]:
+        raise StreamError(f"{config.manifest_url}: no split {config.split!r}; "
+                          f"available: {', '.join(sorted(manifest['splits']))}")
+    yaw_limit(config.orientation)
+    members = {}
+    for f in config.fields:
+        if f not in FIELD_MEMBERS:
+            raise StreamError(f"unknown field {f!r}; known: {', '.join(FIELD_MEMBERS)}")
+        ext = next((e for e in FIELD_MEMBERS[f] if e in manifest["fields"]), None)
+        if ext is None:
+            raise StreamError(f"{config.manifest_url}: field {f!r} is not in this dataset (it has "
+                              f"{', '.join(sorted(manifest['fields']))}); run its prepare stage first")
+        members[f] = ext
+    members.setdefault("meta", "json")
+    stages = {manifest["fields"][ext]["stage"] for ext in members.values()}
+    groups = set(manifest["splits"][config.split])
+    by_name: dict[str, dict] = {}
+    for entry in manifest["shards"]:
+        if entry["group"] in groups:
+            by_name.setdefault(entry["name"], {})[entry["stage"]] = entry
+    refs = []
+    for name, entries in by_name.items():
+        missing_stage = stages - set(entries)
+        if missing_stage:
+            raise StreamError(f"{config.manifest_url}: shard {name} has no {sorted(missing_stage)} stage")
+        urls, skip = {}, set()
+        for stage in stages:
+            e = entries[stage]
+            if not config.allow_unsafe:
+                check_relative_url(e["url"], config.manifest_url)
+            urls[stage] = (shard_url(config.manifest_url, e["url"]), e["sha256"], e["bytes"])
+            skip |= set(e.get("missing_keys", []))
+        refs.append(ShardRef(name, entries["images"]["nsamples"] - len(skip), urls, frozenset(skip)))
+    return manifest, refs, members
+
+
+def epoch_order(refs: list[ShardRef], shuffle: bool, seed: int, epoch: int) -> list[ShardRef]:
+    if not shuffle:
+        return list(refs)
+    order = list(refs)
+    random.Random(f"{seed}/{epoch}/shards").shuffle(order)
+    return order
+
+
+def rank_range(total: int, rank: int, world: int, even: str) -> tuple[int, int]:
+    """[start, stop) positions of a rank; stop may exceed ``total`` (wrap-around padding)."""
+    if even == "pad":
+        length = math.ceil(total / world)
+    elif even == "drop":
+        length = total // world
+    else:
+        raise StreamError(f"even={even!r}: expected 'pad' or 'drop'")
+    return rank * length, (rank + 1) * length
+
+
+def worker_range(start: int, stop: int, worker: int, workers: int) -> tuple[int, int]:
+    length = stop - start
+    base, extra = divmod(length, workers)
+    lo = start + worker * base + min(worker, extra)
+    return lo, lo + base + (1 if worker < extra else 0)
+
+
+def reads_for(order: list[ShardRef], start: int, stop: int) -> list[tuple[ShardRef, int, int, bool]]:
+    """(shard, lo, hi, is_pad) in-shard index ranges covering positions [start, stop)."""
+    total = sum(r.count for r in order)
+    if total == 0:
+        return []
+    offsets = np.cumsum([0] + [r.count for r in order])
+    reads = []
+    pos = start
+    while pos < stop:
+        p = pos % total
+        i = int(np.searchsorted(offsets, p, side="right") - 1)
+        lo = p - offsets[i]
+        take = min(order[i].count - lo, stop - pos)
+        reads.append((order[i], int(lo), int(lo + take), pos >= total))
+        pos += take
+    return reads
+
+
+def batches_per_worker(config: StreamConfig, total: int, rank: int, world: int, workers: int):
+    start, stop = rank_range(total, rank, world, config.even)
+    return [math.ceil((hi - lo) / config.batch_size)
+            for lo, hi in (worker_range(start, stop, w, workers) for w in range(workers))]
+
+
+def resume_point(batches_done: int, counts: list[int]) -> tuple[list[int], int]:
+    """Batches each worker delivered after ``batches_done`` round-robin batches, and the worker
+    that delivers the next one (DataLoader order: cycle over workers, skipping exhausted ones)."""
+    done = [0] * len(counts)
+    w, k = 0, 0
+    while k < batches_done and any(d < c for d, c in zip(done, counts)):
+        if done[w] < counts[w]:
+            done[w] += 1
+            k += 1
+        w = (w + 1) % len(counts)
+    return done, w
+
+
+def dist_info(rank: int | None, world: int | None) -> tuple[int, int]:
+    """Rank and world size from arguments, torch.distributed, or RANK/WORLD_SIZE."""
+    if rank is not None and world is not None:
+        return rank, world
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+class _Opener:
+    def __init__(self, config: StreamConfig):
+        self.cache = ShardCache(config.cache_dir, config.cache_bytes) if config.cache_dir else None
+
+    def open(self, url: str, sha256: str, nbytes: int):
+        import io
+
+        if self.cache:
+            return open(self.cache.get(url, sha256, nbytes), "rb")
+        return io.BytesIO(fetch_verified(url, sha256, nbytes))
+
+
+class ShardStream(IterableDataset):
+    """The per-rank dataset; each DataLoader worker reads its own contiguous range."""
+
+    def __init__(self, config: StreamConfig, epoch: int, rank: int, world: int, workers: int,
+                 skip_batches: list[int] | None = None, first_worker: int = 0):
+        super().__init__()
+        self.config, self.epoch, self.rank, self.world = config, epoch, rank, world
+        self.workers = max(workers, 1)
+        self.manifest, self.refs, self.members = resolve(config)
+        self.skip_batches = skip_batches or [0] * self.workers
+        self.first_worker = first_worker  # DataLoader worker 0 reads this logical worker's range
+
+    @property
+    def total(self) -> int:
+        return sum(r.count for r in self.refs)
+
+    def _raw(self, worker: int) -> Iterator[dict]:
+        order = epoch_order(self.refs, self.config.shuffle, self.config.seed, self.epoch)
+        start, stop = rank_range(self.total, self.rank, self.world, self.config.even)
+        lo, hi = worker_range(start, stop, worker, self.workers)
+        opener = _Opener(self.config)
+        wanted = {}
+        for ext in self.members.values():
+            wanted.setdefault(self.manifest["fields"][ext]["stage"], set()).add(ext)
+        for ref, a, b, is_pad in reads_for(order, lo, hi):
+            iters = {stage: iter_samples(opener.open(*ref.urls[stage]), ref.urls[stage][0],
+                                         select=exts.__contains__)
+                     for stage, exts in wanted.items()}
+            index = 0
+            primary = iters.pop("images")
+            pending = {stage: next(it, None) for stage, it in iters.items()}
+            for key, sample in primary:
+                complete = True
+                for stage, it in iters.items():
+                    item = pending[stage]
+                    if item is not None and item[0] == key:
+                        sample.update(item[1])
+                        pending[stage] = next(it, None)
+                    else:
+                        complete = False
+                if not complete or key in ref.skip_keys:
+                    if key not in ref.skip_keys:
+                        raise StreamError(f"{ref.name}: sample {key} is missing from a stage's shard "
+                                          "but not listed in its missing_keys")
+                    continue
+                if a <= index < b:
+                    yield {"key": key, "members": sample, "is_pad": is_pad}
+                index += 1
+                if index >= b:
+                    break
+
+    def __iter__(self):
+        info = get_worker_info()
+        worker = ((info.id if info else 0) + self.first_worker) % self.workers
+        raw = self._raw(worker)
+        if self.config.shuffle:
+            rng = random.Random(f"{self.config.seed}/{self.epoch}/{self.rank}/{worker}")
+            raw = _shuffle(raw, bufsize=self.config.shuffle_buffer,
+                           initial=self.config.shuffle_buffer, rng=rng)
+        batch, skipped = [], 0
+        for item in raw:
+            batch.append(item)
+            if len(batch) == self.config.batch_size:
+                if skipped < self.skip_batches[worker]:
+                    skipped += 1
+                else:
+                    yield collate([decode_sample(i, self.members, self.config, self.epoch)
+                                   for i in batch])
+                batch = []
+        if batch and skipped >= self.skip_batches[worker]:
+            yield collate([decode_sample(i, self.members, self.config, self.epoch) for i in batch])
+
+
+def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epoch: int) -> dict:
+    """Decode the requested members, apply the yaw augmentation, attach the pose labels."""
+    raw = item["members"]
+    meta = decode_member("json", raw["json"])
+    out = {"key": item["key"], "is_pad": item["is_pad"], "meta": meta}
+    for f, ext in members.items():
+        if f != "meta":
+            out[f] = decode_member(ext, raw[ext])
+    limit = yaw_limit(config.orientation)
+    yaw = float(meta["yaw"])
+    if limit > 0:
+        rng = np.random.default_rng(
+            [config.seed, epoch, int.from_bytes(item["key"].encode()[:16].ljust(16, b"\0"), "big") % 2**63])
+        yaw = roll_views(out, meta, rng, limit)
+    size = meta["sat_size"]
+    cam_en = np.array([(meta["cam_x"] - size / 2) * meta["gsd"], -(meta["cam_y"] - size / 2) * meta["gsd"]])
+    r, t = geometry.pose_from_camera(cam_en, yaw)
+    out.update(yaw=yaw, R=r, t=t, cam_xy=np.array([meta["cam_x"], meta["cam_y"]]))
+    return out
+
+
+def roll_views(sample: dict, meta: dict, rng: np.random.Generator, limit: float) -> float:
+    """Roll the panorama (and/or its token columns) by a random heading; returns the new yaw."""
+    width = meta["pano_width"]
+    step = 1
+    if "grd_dino" in sample:
+        tokens = sample["grd_dino"].shape[1]
+        if width % tokens:
+            raise StreamError(f"panorama width {width} is not a multiple of its {tokens} token columns")
+        step = width // tokens
+    units = width // step
+    if limit >= 180:
+        shift_units = int(rng.integers(units))
+    else:
+        delta = rng.uniform(-limit, limit)
+        shift_units = int(round(-delta / 360 * units))
+    if "pano" in sample:
+        sample["pano"] = np.roll(sample["pano"], shift_units * step, axis=1)
+    if "grd_dino" in sample:
+        sample["grd_dino"] = np.roll(sample["grd_dino"], shift_units, axis=1)
+    return geometry.yaw_after_roll(float(meta["yaw"]), shift_units * step, width)
+
+
+def _image_tensor(images: list[np.ndarray]) -> torch.Tensor:
+    """BGR uint8 HWC -> RGB float32 CHW in [0, 1]."""
+    stacked = np.stack(images)[..., ::-1].transpose(0, 3, 1, 2)
+    return torch.from_numpy(np.ascontiguousarray(stacked)).float().div_(255.0)
+
+
+def collate(samples: list[dict]) -> dict:
+    batch: dict = {"key": [s["key"] for s in samples], "city": [s["meta"]["city"] for s in samples],
+                   "is_pad": torch.tensor([s["is_pad"] for s in samples])}
+    for f in ("pano", "sat"):
+        if f in samples[0]:
+            batch[f] = _image_tensor([s[f] for s in samples])
+    for f in ("grd_dino", "sat_dino", "height"):
+        if f in samples[0]:
+            batch[f] = torch.from_numpy(np.stack([s[f] for s in samples]).astype(np.float32))
+    for f in ("yaw", "R", "t", "cam_xy"):
+        batch[f] = torch.from_numpy(np.stack([np.asarray(s[f], np.float64) for s in samples])).float()
+    batch["gsd"] = torch.tensor([s["meta"]["gsd"] for s in samples], dtype=torch.float32)
+    batch["sat_size"] = torch.tensor([s["meta"]["sat_size"] for s in samples])
+    return batch
+
+
+class StreamLoader:
+    """Iterable over batches for one rank, with epochs and a resumable state."""
+
+    def __init__(self, config: StreamConfig, epoch: int = 0, num_workers: int = 0,
+                 rank: int | None = None, world_size: int | None = None):
+        self.config, self.epoch, self.num_workers = config, epoch, num_workers
+        self.rank, self.world = dist_info(rank, world_size)
+        self.batches_done = 0
+        self._probe = ShardStream(config, epoch, self.rank, self.world, max(num_workers, 1))
+
+    @property
+    def manifest(self) -> dict:
+        return self._probe.manifest
+
+    def _counts(self) -> list[int]:
+        return batches_per_worker(self.config, self._probe.total, self.rank, self.world,
+                                  max(self.num_workers, 1))
+
+    def __len__(self) -> int:
+        return sum(self._counts())
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch, self.batches_done = epoch, 0
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "batches_done": self.batches_done, "seed": self.config.seed,
+                "rank": self.rank, "world_size": self.world, "num_workers": self.num_workers}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in ("seed", "world_size", "num_workers"):
+            mine = {"seed": self.config.seed, "world_size": self.world, "num_workers": self.num_workers}[k]
+            if state[k] != mine:
+                raise StreamError(f"cannot resume: the saved stream had {k}={state[k]}, this one {mine}")
+        self.epoch, self.batches_done = state["epoch"], state["batches_done"]
+
+    def __iter__(self):
+        skip, first = resume_point(self.batches_done, self._counts())
+        dataset = ShardStream(self.config, self.epoch, self.rank, self.world,
+                              max(self.num_workers, 1), skip, first)
+        loader = DataLoader(dataset, batch_size=None, num_workers=self.num_workers)
+        for batch in loader:
+            self.batches_done += 1
+            yield batch
+
+
+def open_stream(manifest_url: str, split: str, fields=("pano", "sat", "meta"), batch_size: int = 24,
+                shuffle: bool = True, seed: int = 0, epoch: int = 0, num_workers: int = 0,
+                orientation: str = "known", rank: int | None = None, world_size: int | None = None,
+                even: str = "pad", cache_dir: str | None = None, cache_bytes: int | None = None,
+                shuffle_buffer: int = 256, allow_unsafe: bool = False) -> StreamLoader:
+    """A resumable, distributed-aware stream of batches over one split of a prepared dataset."""
+    config = StreamConfig(manifest_url, split, tuple(fields), batch_size, shuffle, seed,
+                          str(orientation), even, shuffle_buffer, cache_dir, cache_bytes, allow_unsafe)
+    return StreamLoader(config, epoch, num_workers, rank, world_size)

@@ -1,0 +1,156 @@
+"""Streams: exactly once per epoch across ranks and workers, deterministic, resumable, safe."""
+
+import json
+import shutil
+from collections import Counter
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.remote import ShardChecksumError, UnsafeManifestError
+from pipeline.stream import StreamError, open_stream
+from tests.conftest import run_prepare
+from viewbridge import geometry
+
+
+@pytest.fixture(scope="module")
+def dataset(vigor_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("stream_ds")
+    run_prepare(vigor_world, out)
+    return out
+
+
+def _split_keys(dataset, protocol="same_area", role="train"):
+    rows = pq.read_table(dataset / "index.parquet").to_pylist()
+    return {r["key"] for r in rows if r[protocol] == role}
+
+
+def _epoch(dataset, world, workers, epoch=0, seed=0, even="pad", split="same_area/train"):
+    per_rank = []
+    for rank in range(world):
+        loader = open_stream(str(dataset / "manifest.json"), split, fields=("meta",), batch_size=2,
+                             seed=seed, epoch=epoch, num_workers=workers, rank=rank, world_size=world,
+                             even=even)
+        batches = list(loader)
+        assert len(batches) == len(loader)
+        per_rank.append(batches)
+    return per_rank
+
+
+@pytest.mark.parametrize("world", [1, 2, 3])
+@pytest.mark.parametrize("workers", [0, 2])
+def test_exactly_once_and_equal_batches(dataset, world, workers):
+    expected = _split_keys(dataset)
+    per_rank = _epoch(dataset, world, workers)
+    assert len({len(b) for b in per_rank}) == 1  # every rank the same number of batches
+    real = Counter(k for batches in per_rank for b in batches for k, pad in zip(b["key"], b["is_pad"])
+                   if not pad)
+    assert set(real) == expected and set(real.values()) == {1}
+    pads = sum(int(b["is_pad"].sum()) for batches in per_rank for b in batches)
+    assert pads < world and len(real) + pads == world * -(-len(expected) // world)
+
+
+def test_drop_policy_leaves_out_less_than_world(dataset):
+    expected = _split_keys(dataset)
+    per_rank = _epoch(dataset, 3, 0, even="drop")
+    seen = [k for batches in per_rank for b in batches for k in b["key"]]
+    assert len(seen) == len(set(seen)) and set(seen) <= expected
+    assert len(expected) - len(seen) < 3
+    assert len({sum(len(b["key"]) for b in batches) for batches in per_rank}) == 1
+
+
+def _order(dataset, **kw):
+    return [k for batches in _epoch(dataset, 1, 2, **kw) for b in batches for k in b["key"]]
+
+
+def test_order_is_a_function_of_seed_and_epoch(dataset):
+    a = _order(dataset, epoch=0)
+    assert _order(dataset, epoch=0) == a
+    assert _order(dataset, epoch=1) != a and sorted(_order(dataset, epoch=1)) == sorted(a)
+    assert _order(dataset, epoch=0, seed=1) != a
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resume_mid_epoch_repeats_and_skips_nothing(dataset, workers):
+    url = str(dataset / "manifest.json")
+    kw = dict(fields=("meta",), batch_size=2, epoch=2, num_workers=workers)
+    full = [b["key"] for b in open_stream(url, "cross_area/test", **kw)]
+    first = open_stream(url, "cross_area/test", **kw)
+    head = []
+    for b in first:
+        head.append(b["key"])
+        if len(head) == 3:
+            break
+    state = json.loads(json.dumps(first.state_dict()))  # survives a checkpoint file
+    resumed = open_stream(url, "cross_area/test", **kw)
+    resumed.load_state_dict(state)
+    tail = [b["key"] for b in resumed]
+    assert head + tail == full
+
+
+def test_unknown_orientation_labels_match_the_pixel_roll(dataset):
+    url = str(dataset / "manifest.json")
+    known = {k: (p, c, t) for b in open_stream(url, "same_area/test", fields=("pano", "meta"),
+                                                  shuffle=False, batch_size=4)
+             for k, p, c, t in zip(b["key"], b["pano"], b["cam_xy"], b["t"])}
+    yaws = []
+    for b in open_stream(url, "same_area/test", fields=("pano", "meta"), shuffle=False, batch_size=4,
+                         orientation="unknown", seed=3):
+        for k, pano, yaw, r, t, gsd, size in zip(b["key"], b["pano"], b["yaw"], b["R"], b["t"], b["gsd"],
+                                                 b["sat_size"]):
+            ref, cam_xy, t_known = known[k]
+            width = ref.shape[-1]
+            shift = -float(yaw) / 360 * width  # the roll that the label says was applied
+            assert abs(shift - round(shift)) < 1e-3
+            assert np.array_equal(pano.numpy(), np.roll(ref.numpy(), int(round(shift)), axis=-1))
+            cam_en = np.array([(cam_xy[0] - size / 2) * gsd, -(cam_xy[1] - size / 2) * gsd])
+            # t = -R c, not -c: the camera maps to the ground-frame origin.
+            np.testing.assert_allclose(r.numpy() @ cam_en + t.numpy(), 0, atol=1e-4)
+            rr, tt = geometry.pose_from_camera(cam_en, float(yaw))
+            np.testing.assert_allclose(t.numpy(), tt, atol=1e-4)
+            yaws.append(float(yaw))
+    assert np.ptp(yaws) > 90  # headings are spread over the circle
+    for b in open_stream(url, "same_area/test", fields=("meta",), orientation="20", batch_size=8):
+        assert float(b["yaw"].abs().max()) <= 20.0 + 360 / 256
+
+
+@pytest.fixture
+def damaged(dataset, tmp_path):
+    out = tmp_path / "ds"
+    shutil.copytree(dataset, out)
+    return out
+
+
+def _first_shard(root, split="same_area/test"):
+    manifest = json.loads((root / "manifest.json").read_text())
+    group = manifest["splits"][split][0]
+    return next(s["url"] for s in manifest["shards"] if s["group"] == group)
+
+
+def test_flipped_byte_and_truncation_are_caught_naming_the_shard(damaged):
+    shard = _first_shard(damaged)
+    path = damaged / shard
+    data = bytearray(path.read_bytes())
+    data[700] ^= 0x40
+    path.write_bytes(bytes(data))
+    with pytest.raises(ShardChecksumError, match=shard.replace("/", ".")):
+        list(open_stream(str(damaged / "manifest.json"), "same_area/test", shuffle=False))
+    path.write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(ShardChecksumError, match="corrupted shard"):
+        list(open_stream(str(damaged / "manifest.json"), "same_area/test", shuffle=False))
+
+
+def test_pipe_url_is_refused_unless_allowed(damaged):
+    manifest = json.loads((damaged / "manifest.json").read_text())
+    manifest["shards"][0]["url"] = "pipe:cat /etc/passwd"
+    (damaged / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(UnsafeManifestError, match="pipe:"):
+        open_stream(str(damaged / "manifest.json"), "same_area/test")
+
+
+def test_unknown_split_and_field_are_clear_errors(dataset):
+    with pytest.raises(StreamError, match="no split 'same_area/trian'"):
+        open_stream(str(dataset / "manifest.json"), "same_area/trian")
+    with pytest.raises(StreamError, match="field 'grd_dino' is not in this dataset"):
+        open_stream(str(dataset / "manifest.json"), "same_area/test", fields=("grd_dino",))
