@@ -177,7 +177,7 @@ def resume_point(batches_done: int, counts: list[int]) -> tuple[list[int], int]:
     that delivers the next one (DataLoader order: cycle over workers, skipping exhausted ones)."""
     done = [0] * len(counts)
     w, k = 0, 0
-    while k < batches_done and any(d < c for d, c in zip(done, counts)):
+    while k < batches_done and any(d < c for d, c in zip(done, counts, strict=True)):
         if done[w] < counts[w]:
             done[w] += 1
             k += 1

@@ -44,7 +44,7 @@ def test_exactly_once_and_equal_batches(dataset, world, workers):
     expected = _split_keys(dataset)
     per_rank = _epoch(dataset, world, workers)
     assert len({len(b) for b in per_rank}) == 1  # every rank the same number of batches
-    real = Counter(k for batches in per_rank for b in batches for k, pad in zip(b["key"], b["is_pad"])
+    real = Counter(k for batches in per_rank for b in batches for k, pad in zip(b["key"], b["is_pad"], strict=True)
                    if not pad)
     assert set(real) == expected and set(real.values()) == {1}
     pads = sum(int(b["is_pad"].sum()) for batches in per_rank for b in batches)
@@ -93,12 +93,12 @@ def test_unknown_orientation_labels_match_the_pixel_roll(dataset):
     url = str(dataset / "manifest.json")
     known = {k: (p, c, t) for b in open_stream(url, "same_area/test", fields=("pano", "meta"),
                                                   shuffle=False, batch_size=4)
-             for k, p, c, t in zip(b["key"], b["pano"], b["cam_xy"], b["t"])}
+             for k, p, c, t in zip(b["key"], b["pano"], b["cam_xy"], b["t"], strict=True)}
     yaws = []
     for b in open_stream(url, "same_area/test", fields=("pano", "meta"), shuffle=False, batch_size=4,
                          orientation="unknown", seed=3):
         for k, pano, yaw, r, t, gsd, size in zip(b["key"], b["pano"], b["yaw"], b["R"], b["t"], b["gsd"],
-                                                 b["sat_size"]):
+                                                 b["sat_size"], strict=True):
             ref, cam_xy, t_known = known[k]
             width = ref.shape[-1]
             shift = -float(yaw) / 360 * width  # the roll that the label says was applied
