@@ -44,8 +44,8 @@ def test_exactly_once_and_equal_batches(dataset, world, workers):
     expected = _split_keys(dataset)
     per_rank = _epoch(dataset, world, workers)
     assert len({len(b) for b in per_rank}) == 1  # every rank the same number of batches
-    real = Counter(k for batches in per_rank for b in batches for k, pad in zip(b["key"], b["is_pad"], strict=True)
-                   if not pad)
+    real = Counter(k for batches in per_rank for b in batches
+                   for k, pad in zip(b["key"], b["is_pad"], strict=True) if not pad)
     assert set(real) == expected and set(real.values()) == {1}
     pads = sum(int(b["is_pad"].sum()) for batches in per_rank for b in batches)
     assert pads < world and len(real) + pads == world * -(-len(expected) // world)
