@@ -132,3 +132,14 @@ def demo(out: str, panoramas: int, workers: int) -> None:
     from pipeline.demo import run_demo
 
     run_demo(Path(out), panoramas, workers)
+
+
+@main.command()
+@click.argument("manifest")
+@click.option("--to", "dest", required=True, help="Destination folder URL (s3://, gs://, file://, ...).")
+def publish(manifest: str, dest: str) -> None:
+    """Upload a dataset, verify every shard at the destination, and write the manifest last."""
+    from pipeline.publish import publish as run_publish
+
+    info = run_publish(manifest, dest)
+    click.echo(f"publish: {info['shards']} shards, {info['bytes'] / 1e6:.1f} MB -> {info['manifest']}")

@@ -1,0 +1,99 @@
+"""Shards shared across machines: HTTP and S3-compatible servers on 127.0.0.1, a bounded cache."""
+
+import functools
+import subprocess
+import sys
+import threading
+from collections import Counter
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.stream import open_stream
+from pipeline.verify import verify
+from tests.conftest import run_prepare
+
+PIPELINE = str(Path(sys.executable).parent / "pipeline")
+
+
+class _Quiet(SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture(scope="module")
+def dataset(vigor_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("remote_ds")
+    run_prepare(vigor_world, out)
+    return out
+
+
+@pytest.fixture
+def http_url(dataset):
+    server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_Quiet, directory=str(dataset)))
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+
+
+def _keys(loader):
+    return Counter(k for b in loader for k in b["key"])
+
+
+def test_stream_from_http_equals_local(dataset, http_url):
+    local = _keys(open_stream(str(dataset / "manifest.json"), "same_area/train", batch_size=4))
+    remote = _keys(open_stream(f"{http_url}/manifest.json", "same_area/train", batch_size=4,
+                               num_workers=2))
+    assert remote == local and set(remote.values()) == {1}
+    report = verify(f"{http_url}/manifest.json")
+    assert report.ok and report.samples == 32
+
+
+def test_cache_fills_verified_and_respects_its_bound(dataset, http_url, tmp_path):
+    cache = tmp_path / "cache"
+    first = _keys(open_stream(f"{http_url}/manifest.json", "same_area/test", cache_dir=str(cache)))
+    files = sorted(cache.glob("*.tar"))
+    assert files and first == _keys(open_stream(f"{http_url}/manifest.json", "same_area/test",
+                                                cache_dir=str(cache)))
+    biggest = max(f.stat().st_size for f in files)
+    small = tmp_path / "small"
+    _keys(open_stream(f"{http_url}/manifest.json", "same_area/test", cache_dir=str(small),
+                      cache_bytes=biggest))
+    assert sum(f.stat().st_size for f in small.glob("*.tar")) <= biggest
+
+
+@pytest.fixture
+def s3(monkeypatch):
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://{host}:{port}"}
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    import fsspec
+
+    fsspec.filesystem("s3", skip_instance_cache=True).mkdir("vigor-bucket")
+    yield env
+    server.stop()
+
+
+def test_publish_to_s3_then_stream_and_verify(dataset, s3):
+    import os
+
+    run = subprocess.run([PIPELINE, "publish", str(dataset / "manifest.json"), "--to",
+                          "s3://vigor-bucket/vigor-v1/"], capture_output=True, text=True,
+                         env={**os.environ, **s3}, timeout=300)
+    assert run.returncode == 0, run.stderr
+    url = "s3://vigor-bucket/vigor-v1/manifest.json"
+    expected = {r["key"] for r in pq.read_table(dataset / "index.parquet").to_pylist()
+                if r["cross_area"] == "test"}
+    assert set(_keys(open_stream(url, "cross_area/test", batch_size=5))) == expected
+    run = subprocess.run([PIPELINE, "verify", url], capture_output=True, text=True,
+                         env={**os.environ, **s3}, timeout=300)
+    assert run.returncode == 0 and "OK" in run.stdout, run.stderr
