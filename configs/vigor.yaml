@@ -21,3 +21,29 @@ sat:
   codec: png            # png (lossless) | jpg
   jpeg_quality: 95
   png_level: 3
+# Model stages (`--stages images,dinov2,height`). Each writes its own tar set aligned by key with
+# the images stage, so adding or recomputing one never touches the others.
+dinov2:
+  weights: null           # local folder in the Hugging Face layout (--dinov2 PATH)
+  pano_input: [714, 1428] # [h, w] fed to the backbone; multiples of 14 (FG2's ViT-L/14 preset)
+  sat_input: [630, 630]
+  normalize: none         # none: [0,1] pixels as FG2 (and ViewBridge, built on it) feed them | imagenet
+  dtype: float16          # float16 | int8 (per-token scale; fidelity measured and recorded)
+  batch_size: 8
+height:
+  weights: null           # Depth Anything V2 (relative) folder (--depth-model PATH)
+  anchor_m: -3.0          # the ground (smallest inverse depth) in the camera frame; paper ablates -1..-5
+  scale_rule: range       # range: largest value -> top_m | per_unit: metres_per_unit above the minimum
+  top_m: 10.0
+  metres_per_unit: 1.0
+  size: 158               # stored height map side (px); same extent and centre as the satellite crop
+  bev_n: 41               # BEV cells per side for the layer index map
+  bev_extent_m: 71.0
+  layers: 11              # BEV height layers evenly over [z_min, z_max]
+  z_min: -10.0
+  z_max: 10.0
+  batch_size: 8
+models:
+  device: auto            # auto (CUDA with fp16 where present) | cpu
+  torch_threads: auto     # per worker; auto = cores / workers, so workers do not oversubscribe
+  resource: null          # e.g. GPU: model tasks ask the Dask cluster for one unit of this resource

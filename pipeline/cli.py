@@ -40,13 +40,19 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int) -> Non
 @click.option("--labels", default=None, help="Label folder: auto | corrected | original | <folder>.")
 @click.option("--max-error-rate", type=float, default=None,
               help="Fail (exit 1, no manifest) when quarantined/input exceeds this.")
+@click.option("--stages", default="images", show_default=True,
+              help="Comma-separated: images,dinov2,height. Images are always kept up to date; model "
+                   "stages already in OUT stay unless recomputed.")
+@click.option("--dinov2", "dinov2_path", default=None, help="DINOv2 weights folder (Hugging Face layout).")
+@click.option("--depth-model", "depth_path", default=None, help="Depth Anything V2 weights folder.")
 @click.option("--overwrite", is_flag=True, help="Discard earlier output instead of resuming.")
 @click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
 def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labels,
-            max_error_rate, overwrite, no_progress) -> None:
+            max_error_rate, stages, dinov2_path, depth_path, overwrite, no_progress) -> None:
     """Preprocess a dataset into sharded WebDataset tars with Parquet indexes and a manifest."""
     from pipeline.config import ConfigError, load_config
     from pipeline.jobs import prepare as run_prepare
+    from pipeline.models import ModelError
     from pipeline.sources.vigor import LayoutError, read_vigor
     from pipeline.summary import format_summary
 
@@ -58,6 +64,10 @@ def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labe
         config["labels"] = labels
     if max_error_rate is not None:
         config["max_error_rate"] = max_error_rate
+    if dinov2_path:
+        config["dinov2"]["weights"] = dinov2_path
+    if depth_path:
+        config["height"]["weights"] = depth_path
     try:
         source = read_vigor(root, config["labels"], config["semi_positives"],
                             config["val_fraction"], config["split_seed"])
@@ -69,8 +79,12 @@ def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labe
         click.echo(f"dask: {client.scheduler.address} "
                    f"dashboard: {link if link else 'unavailable (pip install bokeh)'}", err=True)
 
-    result = run_prepare(source, config, out, workers=workers, scheduler=scheduler,
-                         overwrite=overwrite, progress=not no_progress, on_client=show_dashboard)
+    try:
+        result = run_prepare(source, config, out, workers=workers, scheduler=scheduler,
+                             overwrite=overwrite, progress=not no_progress, on_client=show_dashboard,
+                             stages=tuple(s.strip() for s in stages.split(",") if s.strip()))
+    except (ModelError, ValueError) as err:
+        raise click.ClickException(str(err)) from None
     click.echo(format_summary(result, dataset))
     if result.manifest_path is None:
         sys.exit(1)
@@ -143,3 +157,19 @@ def publish(manifest: str, dest: str) -> None:
 
     info = run_publish(manifest, dest)
     click.echo(f"publish: {info['shards']} shards, {info['bytes'] / 1e6:.1f} MB -> {info['manifest']}")
+
+
+@main.group()
+def models() -> None:
+    """Model folders for the prepare stages."""
+
+
+@models.command("tiny")
+@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--seed", default=0, show_default=True)
+def models_tiny(out: str, seed: int) -> None:
+    """Write tiny random-initialised DINOv2 and Depth Anything V2 folders (for tests and demos)."""
+    from pipeline.models import make_tiny_models
+
+    for name, path in make_tiny_models(out, seed).items():
+        click.echo(f"{name}: {path}")

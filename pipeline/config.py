@@ -42,8 +42,23 @@ def set_key(config: dict, dotted: str, value) -> None:
     node[last] = value
 
 
+MODEL_STAGES = ("dinov2", "height")
+RUNTIME_KEYS = ("max_error_rate", "models")
+
+
+def _sha(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
+
+
 def config_hash(config: dict) -> str:
-    """sha256 of the canonical JSON of the parts of the config that change shard bytes."""
+    """sha256 of what changes the images stage's bytes (model stages and run-time keys excluded)."""
     relevant = copy.deepcopy(config)
-    relevant.pop("max_error_rate", None)
-    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()
+    for key in MODEL_STAGES + RUNTIME_KEYS:
+        relevant.pop(key, None)
+    return _sha(relevant)
+
+
+def stage_hash(config: dict, stage: str, weights_sha256: str) -> str:
+    """sha256 of what changes a model stage's bytes: the images it reads, its section, its weights."""
+    section = {k: v for k, v in config[stage].items() if k != "weights"}
+    return _sha({"images": config_hash(config), stage: section, "weights": weights_sha256})

@@ -22,7 +22,9 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from pipeline import manifest as manifest_mod
-from pipeline.config import config_hash
+from pipeline import models
+from pipeline.config import MODEL_STAGES, config_hash, stage_hash
+from pipeline.model_stages import build_model_shard
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.sample_builder import build_members, quarantine_from, sample_json
 from pipeline.shards import write_json_atomic, write_tar
@@ -81,7 +83,7 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
         try:
             row, sample_members = build_members(sample, config)
         except BadInput as err:
-            quarantine.append(quarantine_from(sample, err).__dict__)
+            quarantine.append({**quarantine_from(sample, err).__dict__, "stage": IMAGES})
             continue
         row["shard"] = url
         meta = sample_json(row)
@@ -177,50 +179,122 @@ def remove_temp_files(out: Path) -> None:
         p.unlink(missing_ok=True)
 
 
+def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, str]:
+    """{model stage: its hash} for the requested model stages; checks their weights first."""
+    hashes = {}
+    for stage in stages:
+        if stage == IMAGES:
+            continue
+        if stage not in MODEL_STAGES:
+            raise ValueError(f"unknown stage {stage!r}; known: images, {', '.join(MODEL_STAGES)}")
+        weights = config[stage]["weights"]
+        if not weights:
+            flag = {"dinov2": "--dinov2", "height": "--depth-model"}[stage]
+            raise models.ModelError(f"stage {stage} needs a weights folder ({flag} PATH)")
+        (models.check_dinov2 if stage == "dinov2" else models.check_depth_anything)(weights)
+        hashes[stage] = stage_hash(config, stage, models.weights_sha256(weights))
+    return hashes
+
+
+def _submit_model_stage(client, stage: str, plans: list[ShardPlan], config: dict, out: Path,
+                        shash: str, workers: int):
+    resource = config["models"].get("resource")
+    return [client.submit(build_model_shard, p.name, p.group, stage, config, str(out), shash, workers,
+                          key=f"{stage}-{p.name}", pure=False, retries=3,
+                          resources={resource: 1} if resource else None) for p in plans]
+
+
+def _collect(futures, total: int, desc: str, progress: bool, count) -> list[dict]:
+    from dask.distributed import as_completed
+
+    markers = []
+    with tqdm(total=total, unit="sample", desc=desc, disable=not progress) as bar:
+        for fut in as_completed(futures):
+            marker = fut.result()
+            markers.append(marker)
+            bar.update(count(marker))
+    return markers
+
+
+def _stage_markers(out: Path, stage: str, plans: list[ShardPlan], chash: str) -> dict | None:
+    """Markers of an earlier run of ``stage`` that cover every shard of this images stage."""
+    found = {}
+    for p in plans:
+        path = marker_path(out, stage, p)
+        if not path.is_file():
+            return None
+        m = json.loads(path.read_text())
+        if m.get("images_hash") != chash:
+            return None
+        found[p.name] = m
+    return found
+
+
 def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
             scheduler: str | None = None, overwrite: bool = False, progress: bool = True,
-            on_client=None) -> PrepareResult:
-    """Run the images stage over a source index and write index, quarantine and manifest."""
+            on_client=None, stages: tuple[str, ...] = (IMAGES,)) -> PrepareResult:
+    """Run the images stage (resumed) and the requested model stages; write tables and manifest."""
     out = Path(out)
+    hashes = stage_plan(config, stages)
     if overwrite:
         clean_output(out)
     out.mkdir(parents=True, exist_ok=True)
     chash = config_hash(config)
     plans = plan_shards(source_index.samples, int(config["shard_size"]))
-    kept = {p.name: m for p in plans if (m := load_committed(out, IMAGES, p, chash))}
-    todo = [p for p in plans if p.name not in kept]
-    markers = dict(kept)
+    markers: dict[str, dict] = {p.name: m for p in plans if (m := load_committed(out, IMAGES, p, chash))}
+    todo = [p for p in plans if p.name not in markers]
+    model_markers: dict[str, dict[str, dict]] = {}
+    model_todo: dict[str, list[ShardPlan]] = {}
+    for stage, shash in hashes.items():
+        model_markers[stage] = {p.name: m for p in plans if (m := load_committed(out, stage, p, shash))}
+        model_todo[stage] = [p for p in plans if p.name not in model_markers[stage]]
     started = ready = time.perf_counter()
-    if todo:
+    processed = 0
+    if todo or any(model_todo.values()):
         with dask_client(workers, scheduler) as client:
             ready = time.perf_counter()
             if on_client:
                 on_client(client)
             for m in run_tasks(client, todo, config, out, chash, progress):
                 markers[m["name"]] = m
+            processed = sum(len(p.samples) for p in todo)
+            for stage, plans_left in model_todo.items():
+                plans_left = [p for p in plans_left if markers[p.name]["shard"]]
+                futures = _submit_model_stage(client, stage, plans_left, config, out, hashes[stage],
+                                              workers)
+                total = sum(markers[p.name]["nsamples"] for p in plans_left)
+                for m in _collect(futures, total, stage, progress, lambda m: m["nsamples"]):
+                    model_markers[stage][m["name"]] = m
     seconds = time.perf_counter() - ready
     remove_temp_files(out)
+    for stage in MODEL_STAGES:  # stages computed by earlier runs stay part of the dataset
+        if stage not in model_markers and (found := _stage_markers(out, stage, plans, chash)):
+            model_markers[stage] = found
     ordered = [markers[p.name] for p in plans]
-    quarantine = [q.__dict__ for q in source_index.quarantine] + [
-        q for m in ordered for q in m["quarantine"]]
-    rows = [r for m in ordered for r in m["rows"]]
+    stage_ordered = {s: [ms[p.name] for p in plans if p.name in ms] for s, ms in model_markers.items()}
+    dropped = {k for ms in stage_ordered.values() for m in ms for k in m["missing_keys"]}
+    quarantine = [{**q.__dict__, "stage": "source"} for q in source_index.quarantine] + [
+        q for m in ordered for q in m["quarantine"]] + [
+        q for ms in stage_ordered.values() for m in ms for q in m["quarantine"]]
+    rows = [r for m in ordered for r in m["rows"] if r["key"] not in dropped]
     write_table(out / "index.parquet", rows, manifest_mod.INDEX_COLUMNS)
-    write_table(out / "quarantine.parquet", quarantine, list(QuarantineRow.__dataclass_fields__))
-    counts = {"input": source_index.inputs,
-              "written": len(rows), "quarantined": len(quarantine)}
+    write_table(out / "quarantine.parquet", quarantine,
+                [*QuarantineRow.__dataclass_fields__, "stage"])
+    counts = {"input": source_index.inputs, "written": len(rows), "quarantined": len(quarantine)}
     by_reason = dict(sorted(Counter(q["reason"] for q in quarantine).items()))
     manifest_file = None
     rate = counts["quarantined"] / max(counts["input"], 1)
     if rate <= float(config.get("max_error_rate", 1.0)):
         manifest = manifest_mod.build_manifest(config, chash, source_index.info, ordered, counts,
-                                               by_reason)
+                                               by_reason, stage_ordered)
         manifest_file = out / "manifest.json"
         write_json_atomic(manifest_file, manifest)
     return PrepareResult(manifest_file, counts, by_reason,
                          sum(m["bytes"] for m in ordered), seconds, ready - started, len(todo),
-                         len(kept),
-                         {**source_index.info, "error_rate": rate,
-                          "processed_samples": sum(len(p.samples) for p in todo)})
+                         len(plans) - len(todo),
+                         {**source_index.info, "error_rate": rate, "processed_samples": processed,
+                          "stages": [IMAGES, *stage_ordered],
+                          "storage": manifest_mod.storage(ordered, stage_ordered, counts["written"])})
 
 
 def write_table(path: Path, rows: list[dict], columns: list[str]) -> None:

@@ -35,27 +35,94 @@ class ManifestError(ValueError):
     pass
 
 
+VIGOR_PANORAMAS = 105_214
+
+
+def stage_fields(config: dict, stage: str, markers: list[dict]) -> dict:
+    """`fields` entries of a model stage, with what made them and their measured fidelity."""
+    from pipeline.models import weights_sha256
+
+    cfg = config[stage]
+    common = {"stage": stage, "model": cfg["weights"],
+              "weights_sha256": weights_sha256(cfg["weights"]),
+              "config_hash": markers[0]["config_hash"] if markers else None}
+    if stage == "dinov2":
+        tokens = sum(m["stats"].get("tokens", 0) for m in markers)
+        cos_sum = sum(m["stats"].get("cos_sum", 0) for m in markers)
+        fidelity = {"mean_cosine_to_fp32": cos_sum / max(tokens, 1),
+                    "min_cosine_to_fp32": min((m["stats"].get("cos_min", 1.0) for m in markers),
+                                              default=1.0)}
+        out = {}
+        for member, view, size in (("grd_dino", "panorama", cfg["pano_input"]),
+                                   ("sat_dino", "satellite crop", cfg["sat_input"])):
+            h, w = size[0] // 14, size[1] // 14
+            out[f"{member}.npy"] = {**common, "meaning": "DINOv2 last-layer normalised patch tokens "
+                                    f"of the stored {view} (CLS and register tokens dropped)",
+                                    "dtype": cfg["dtype"], "shape": [h, w, "C"], "input_size": list(size),
+                                    "normalize": cfg["normalize"], "fidelity": fidelity,
+                                    "frame": "token (i, j) covers input rows [14 i, 14 i + 14) "
+                                             "and columns [14 j, 14 j + 14)"}
+            if cfg["dtype"] == "int8":
+                out[f"{member}.scale.npy"] = {**common, "meaning": f"per-token scale of {member}.npy: "
+                                              "float = int8 * scale", "dtype": "float16", "shape": [h, w, 1]}
+        return out
+    return {
+        "height.npy": {**common, "meaning": "pseudo-height (m, ground-view camera frame) from Depth Anything "
+                       "inverse depth on the satellite crop: minimum -> anchor_m, linear above "
+                       f"({cfg['scale_rule']})", "dtype": "float16", "shape": [cfg["size"], cfg["size"]],
+                       "anchor_m": cfg["anchor_m"], "scale_rule": cfg["scale_rule"], "top_m": cfg["top_m"],
+                       "metres_per_unit": cfg["metres_per_unit"],
+                       "frame": "the satellite crop's extent and centre at `size` px "
+                                "(gsd * sat_size / size m/px)"},
+        "height_layer.npy": {**common, "meaning": "index of the nearest BEV height layer at each BEV cell "
+                             f"({cfg['layers']} layers over [{cfg['z_min']}, {cfg['z_max']}] m; "
+                             f"{cfg['bev_n']} x {cfg['bev_n']} cells over {cfg['bev_extent_m']} m about the "
+                             "crop centre, row 0 north)", "dtype": "uint8",
+                             "shape": [cfg["bev_n"], cfg["bev_n"]]},
+    }
+
+
+def bytes_per_sample(markers: list[dict], stage_markers: dict[str, list[dict]], written: int) -> dict:
+    per: Counter = Counter()
+    for m in markers + [m for ms in stage_markers.values() for m in ms]:
+        per.update(m["bytes_by_member"])
+    return {k: round(v / max(written, 1), 1) for k, v in sorted(per.items())}
+
+
+def storage(markers: list[dict], stage_markers: dict[str, list[dict]], written: int) -> dict:
+    """Bytes per sample per stage, and the estimate for the full VIGOR (positives only)."""
+    stages = {"images": markers, **stage_markers}
+    per_stage = {s: sum(m["bytes"] for m in ms) / max(written, 1) for s, ms in stages.items()}
+    return {"bytes_per_sample_by_stage": {s: round(v, 1) for s, v in per_stage.items()},
+            "full_vigor_estimate_gb": {s: round(v * VIGOR_PANORAMAS / 1e9, 1) for s, v in per_stage.items()}}
+
+
 def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], counts: dict,
-                   by_reason: dict) -> dict:
-    """The manifest of the shards described by ``markers`` (in plan order)."""
-    shards = [{"url": m["shard"], "name": m["name"], "nsamples": m["nsamples"], "bytes": m["bytes"],
-               "sha256": m["sha256"], "group": m["group"], "stage": m["stage"]}
-              for m in markers if m["shard"]]
-    groups = sorted({s["group"] for s in shards})
+                   by_reason: dict, stage_markers: dict[str, list[dict]] | None = None) -> dict:
+    """The manifest of the shards described by ``markers`` (images, in plan order) and stages."""
+    stage_markers = stage_markers or {}
+    entries = []
+    for m in markers + [m for ms in stage_markers.values() for m in ms]:
+        if m["shard"]:
+            entry = {"url": m["shard"], "name": m["name"], "nsamples": m["nsamples"], "bytes": m["bytes"],
+                     "sha256": m["sha256"], "group": m["group"], "stage": m["stage"]}
+            if m.get("missing_keys"):
+                entry["missing_keys"] = m["missing_keys"]
+            entries.append(entry)
+    groups = sorted({s["group"] for s in entries})
     splits = {name: [g for g in groups if _in_split(g, name)] for name in SPLIT_NAMES}
-    per_member: Counter = Counter()
-    for m in markers:
-        per_member.update(m["bytes_by_member"])
-    written = max(counts["written"], 1)
     sat_ext = f"sat.{config['sat']['codec']}"
     fields = {k: v for k, v in IMAGE_FIELDS.items() if k != "sat"}
     fields[sat_ext] = {**IMAGE_FIELDS["sat"], "codec": config["sat"]["codec"].upper()}
+    for stage, ms in stage_markers.items():
+        fields.update(stage_fields(config, stage, ms))
     return {
         "format": FORMAT, "dataset": config["dataset"], "config": config, "config_hash": chash,
         "code_version": pipeline.__version__, "source": source, "fields": fields,
-        "stages": ["images"], "shards": shards, "splits": splits,
+        "stages": ["images", *stage_markers], "shards": entries, "splits": splits,
         "counts": {**counts, "by_reason": by_reason},
-        "bytes_per_sample": {k: round(v / written, 1) for k, v in sorted(per_member.items())},
+        "bytes_per_sample": bytes_per_sample(markers, stage_markers, counts["written"]),
+        "storage": storage(markers, stage_markers, counts["written"]),
     }
 
 

@@ -28,6 +28,7 @@ from pipeline.codecs import decode_member
 from pipeline.manifest import load_manifest, shard_url
 from pipeline.remote import ShardCache, check_relative_url, fetch_verified
 from pipeline.shards import iter_samples
+from pipeline.stages.features import decode_tokens
 from viewbridge import geometry
 
 # Stream field -> the tar member extensions that can hold it.
@@ -38,6 +39,7 @@ FIELD_MEMBERS = {
     "grd_dino": ("grd_dino.npy",),
     "sat_dino": ("sat_dino.npy",),
     "height": ("height.npy",),
+    "height_layer": ("height_layer.npy",),
 }
 ORIENTATIONS = ("known", "unknown")
 
@@ -228,8 +230,11 @@ class ShardStream(IterableDataset):
         lo, hi = worker_range(start, stop, worker, self.workers)
         opener = _Opener(self.config)
         wanted = {}
-        for ext in self.members.values():
-            wanted.setdefault(self.manifest["fields"][ext]["stage"], set()).add(ext)
+        for field_name, ext in self.members.items():
+            stage = self.manifest["fields"][ext]["stage"]
+            wanted.setdefault(stage, set()).add(ext)
+            if f"{field_name}.scale.npy" in self.manifest["fields"]:
+                wanted[stage].add(f"{field_name}.scale.npy")
         for ref, a, b, is_pad in reads_for(order, lo, hi):
             iters = {stage: iter_samples(opener.open(*ref.urls[stage]), ref.urls[stage][0],
                                          select=exts.__contains__)
@@ -287,6 +292,9 @@ def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epo
     for f, ext in members.items():
         if f != "meta":
             out[f] = decode_member(ext, raw[ext])
+            scale = f"{f}.scale.npy"
+            if scale in raw:
+                out[f] = decode_tokens(out[f], decode_member(scale, raw[scale]))
     limit = yaw_limit(config.orientation)
     yaw = float(meta["yaw"])
     if limit > 0:
@@ -301,25 +309,24 @@ def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epo
 
 
 def roll_views(sample: dict, meta: dict, rng: np.random.Generator, limit: float) -> float:
-    """Roll the panorama (and/or its token columns) by a random heading; returns the new yaw."""
+    """Roll the panorama and/or its token columns by one random heading; returns the new yaw.
+
+    With cached features the heading is quantised to whole token columns (360 / w_tok degrees).
+    """
     width = meta["pano_width"]
-    step = 1
-    if "grd_dino" in sample:
-        tokens = sample["grd_dino"].shape[1]
-        if width % tokens:
-            raise StreamError(f"panorama width {width} is not a multiple of its {tokens} token columns")
-        step = width // tokens
-    units = width // step
+    units = sample["grd_dino"].shape[1] if "grd_dino" in sample else width
     if limit >= 180:
-        shift_units = int(rng.integers(units))
+        shift = int(rng.integers(units))
     else:
-        delta = rng.uniform(-limit, limit)
-        shift_units = int(round(-delta / 360 * units))
-    if "pano" in sample:
-        sample["pano"] = np.roll(sample["pano"], shift_units * step, axis=1)
+        shift = int(round(-rng.uniform(-limit, limit) / 360 * units))
     if "grd_dino" in sample:
-        sample["grd_dino"] = np.roll(sample["grd_dino"], shift_units, axis=1)
-    return geometry.yaw_after_roll(float(meta["yaw"]), shift_units * step, width)
+        sample["grd_dino"] = np.roll(sample["grd_dino"], shift, axis=1)
+    if "pano" in sample:
+        if (shift * width) % units:
+            raise StreamError(f"panorama width {width} is not a multiple of its {units} token columns: "
+                              "the image and its features cannot be rolled by the same heading")
+        sample["pano"] = np.roll(sample["pano"], shift * width // units, axis=1)
+    return float(geometry.wrap_degrees(float(meta["yaw"]) - shift / units * 360.0))
 
 
 def _image_tensor(images: list[np.ndarray]) -> torch.Tensor:
@@ -337,6 +344,9 @@ def collate(samples: list[dict]) -> dict:
     for f in ("grd_dino", "sat_dino", "height"):
         if f in samples[0]:
             batch[f] = torch.from_numpy(np.stack([s[f] for s in samples]).astype(np.float32))
+    if "height_layer" in samples[0]:
+        layers = np.stack([s["height_layer"] for s in samples]).astype(np.int64)
+        batch["height_layer"] = torch.from_numpy(layers)
     for f in ("yaw", "R", "t", "cam_xy"):
         batch[f] = torch.from_numpy(np.stack([np.asarray(s[f], np.float64) for s in samples])).float()
     batch["gsd"] = torch.tensor([s["meta"]["gsd"] for s in samples], dtype=torch.float32)

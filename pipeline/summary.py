@@ -18,6 +18,12 @@ def format_summary(result, dataset: str) -> str:
         lines.append("  quarantined by reason:")
         width = max(len(r) for r in result.by_reason)
         lines += [f"    {r:<{width}}  {n}" for r, n in result.by_reason.items()]
+    store = result.info.get("storage")
+    if store:
+        lines.append("  storage per sample, and for the full VIGOR (105,214 panoramas):")
+        for stage, b in store["bytes_per_sample_by_stage"].items():
+            full = store["full_vigor_estimate_gb"][stage]
+            lines.append(f"    {stage:<8} {b / 1e3:9.1f} kB   ~{full:.1f} GB")
     if result.info.get("missing_cities"):
         lines.append(f"  absent cities: {', '.join(result.info['missing_cities'])}")
     if result.info.get("missing_splits"):

@@ -89,3 +89,21 @@ def dask_cluster():
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+MODEL_SMALL = ("dinov2.pano_input=[126,252]", "dinov2.sat_input=[126,126]", "height.size=32",
+               "dinov2.batch_size=4", "height.batch_size=4")
+
+
+@pytest.fixture(scope="session")
+def tiny_models(tmp_path_factory) -> dict:
+    from pipeline.models import make_tiny_models
+
+    return {k: str(v) for k, v in make_tiny_models(tmp_path_factory.mktemp("models")).items()}
+
+
+def model_config(tiny_models: dict, *extra: str) -> dict:
+    config = small_config(*MODEL_SMALL, *extra)
+    config["dinov2"]["weights"] = tiny_models["dinov2"]
+    config["height"]["weights"] = tiny_models["depth-anything"]
+    return config

@@ -1,0 +1,167 @@
+"""DINOv2 features and pseudo-heights as prepare stages, through the real loading code."""
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from transformers import AutoModel
+
+from pipeline.codecs import decode_member
+from pipeline.models import ModelError, check_depth_anything
+from pipeline.shards import iter_samples
+from pipeline.stages import features
+from pipeline.stages.height import inverse_depth_to_height, layer_index
+from tests.conftest import model_config, run_prepare
+
+STAGES = ("images", "dinov2", "height")
+
+
+@pytest.fixture(scope="module")
+def featured(vigor_world, tiny_models, tmp_path_factory):
+    out = tmp_path_factory.mktemp("featured")
+    result = run_prepare(vigor_world, out, model_config(tiny_models), stages=STAGES)
+    return out, result
+
+
+def _read(out: Path, stage: str) -> dict:
+    found = {}
+    for tar in sorted((out / "shards" / stage).rglob("*.tar")):
+        with open(tar, "rb") as f:
+            for key, members in iter_samples(f):
+                found[key] = {ext: decode_member(ext, d) for ext, d in members.items()}
+    return found
+
+
+def _direct_tokens(path: str, image_bgr: np.ndarray, size, normalize="none") -> np.ndarray:
+    """A plain transformers forward pass, written independently of the stage code."""
+    model = AutoModel.from_pretrained(path).eval()
+    x = cv2.resize(image_bgr, (size[1], size[0]), interpolation=cv2.INTER_AREA)[..., ::-1] / 255.0
+    pixels = torch.tensor(x.transpose(2, 0, 1)[None].copy(), dtype=torch.float32)
+    with torch.no_grad():
+        hidden = model(pixel_values=pixels).last_hidden_state[0]
+    skip = 1 + int(getattr(model.config, "num_register_tokens", 0) or 0)
+    return hidden[skip:].numpy().reshape(size[0] // 14, size[1] // 14, -1)
+
+
+def test_stored_features_equal_a_direct_forward_pass(featured, tiny_models):
+    out, result = featured
+    images, feats = _read(out, "images"), _read(out, "dinov2")
+    assert set(feats) == set(images) and len(feats) == 32
+    for key in sorted(feats)[:4]:
+        grd = _direct_tokens(tiny_models["dinov2"], images[key]["pano.jpg"], (126, 252))
+        sat = _direct_tokens(tiny_models["dinov2"], images[key]["sat.png"], (126, 126))
+        assert feats[key]["grd_dino.npy"].dtype == np.float16
+        np.testing.assert_allclose(feats[key]["grd_dino.npy"].astype(np.float32), grd, rtol=2e-3, atol=2e-3)
+        np.testing.assert_allclose(feats[key]["sat_dino.npy"].astype(np.float32), sat, rtol=2e-3, atol=2e-3)
+    manifest = json.loads((out / "manifest.json").read_text())
+    spec = manifest["fields"]["grd_dino.npy"]
+    assert spec["input_size"] == [126, 252] and spec["normalize"] == "none" and spec["dtype"] == "float16"
+    assert len(spec["weights_sha256"]) == 64
+    assert spec["fidelity"]["mean_cosine_to_fp32"] >= 0.9999
+    assert manifest["stages"] == list(STAGES)
+
+
+def test_register_variant_and_int8_storage(vigor_world, tiny_models, tmp_path):
+    config = model_config(tiny_models, "dinov2.dtype=int8")
+    config["dinov2"]["weights"] = tiny_models["dinov2_registers"]
+    run_prepare(vigor_world, tmp_path, config, stages=("images", "dinov2"))
+    images, feats = _read(tmp_path, "images"), _read(tmp_path, "dinov2")
+    key = sorted(feats)[0]
+    direct = _direct_tokens(tiny_models["dinov2_registers"], images[key]["pano.jpg"], (126, 252))
+    stored = feats[key]
+    assert stored["grd_dino.npy"].dtype == np.int8
+    back = features.decode_tokens(stored["grd_dino.npy"], stored["grd_dino.scale.npy"])
+    assert features.cosine(back, direct).min() >= 0.999
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["fields"]["grd_dino.npy"]["fidelity"]["mean_cosine_to_fp32"] >= 0.999
+
+
+def test_height_conversion_anchor_and_monotone_on_the_true_surface(vigor_world):
+    boxes = np.load(vigor_world / "_synth" / "Chicago_scene.npz")["boxes"]
+    rng = np.random.default_rng(0)
+    true_h = np.where(rng.uniform(size=(64, 64)) < 0.6, 0.0, rng.choice(boxes[:, 4], (64, 64)))
+    altitude = 500.0  # an overhead camera: exact inverse depth of the true surface
+    inv = 1.0 / (altitude - true_h)
+    for anchor in (-1.0, -3.0, -5.0):
+        h = inverse_depth_to_height(inv, anchor_m=anchor)
+        assert np.allclose(h[true_h == 0], anchor, atol=1e-4)  # the ground sits on the anchor
+        order = np.argsort(true_h.ravel(), kind="stable")
+        assert np.all(np.diff(h.ravel()[order]) >= -1e-5)  # monotone in the true height
+        assert h.max() == pytest.approx(10.0, abs=1e-4)
+    per_unit = inverse_depth_to_height(inv, anchor_m=-3, scale_rule="per_unit", metres_per_unit=2.0)
+    assert per_unit.min() == pytest.approx(-3.0)
+    assert list(layer_index(np.array([-10.0, -3.0, -2.9, 0.0, 10.0, 25.0]))) == [0, 4, 4, 5, 10, 10]
+
+
+def test_stored_height_maps_hit_the_anchor(featured):
+    out, _ = featured
+    heights = _read(out, "height")
+    for sample in heights.values():
+        h = sample["height.npy"].astype(np.float32)
+        assert h.shape == (32, 32)
+        assert h.min() == pytest.approx(-3.0, abs=1e-2)
+        assert sample["height_layer.npy"].shape == (41, 41)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["fields"]["height.npy"]["anchor_m"] == -3.0
+
+
+def test_recomputing_one_stage_leaves_the_others_byte_identical(featured, vigor_world, tiny_models,
+                                                                  tmp_path):
+    out = tmp_path / "ds"
+    shutil.copytree(featured[0], out)
+
+    def snapshot(stage):
+        tars = sorted((out / "shards" / stage).rglob("*.tar"))
+        return {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in tars}
+
+    images, height = snapshot("images"), snapshot("height")
+    dino_before = snapshot("dinov2")
+    result = run_prepare(vigor_world, out, model_config(tiny_models, "dinov2.dtype=int8"),
+                         stages=("dinov2",))
+    assert snapshot("images") == images and snapshot("height") == height
+    assert {p: b for p, (b, _) in snapshot("dinov2").items()} != {p: b for p, (b, _) in dino_before.items()}
+    assert result.info["stages"] == list(STAGES)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["fields"]["grd_dino.npy"]["dtype"] == "int8" and "height.npy" in manifest["fields"]
+
+
+def test_missing_or_wrong_weights_fail_before_any_work(vigor_world, tiny_models, tmp_path):
+    config = model_config(tiny_models)
+    config["dinov2"]["weights"] = str(tmp_path / "nope")
+    with pytest.raises(ModelError, match="expected a DINOv2 weights folder"):
+        run_prepare(vigor_world, tmp_path / "out", config, stages=STAGES)
+    assert not (tmp_path / "out").exists()
+    config["dinov2"]["weights"] = tiny_models["depth-anything"]
+    with pytest.raises(ModelError, match="is not DINOv2"):
+        run_prepare(vigor_world, tmp_path / "out", config, stages=STAGES)
+
+
+def test_v2_checkpoint_with_v1_indices_is_refused(tiny_models, tmp_path):
+    bad = tmp_path / "Depth-Anything-V2-Small-hf"
+    shutil.copytree(tiny_models["depth-anything"], bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["backbone_config"]["out_indices"] = [5, 6, 7, 8]
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ModelError, match="V1 backbone out_indices"):
+        check_depth_anything(bad)
+
+
+def test_non_finite_outputs_are_quarantined(vigor_world, tiny_models, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    broken = tmp_path / "dinov2-nan"
+    shutil.copytree(tiny_models["dinov2"], broken)
+    weights = load_file(broken / "model.safetensors")
+    name = next(k for k in weights if k.endswith("layernorm.weight"))
+    weights[name] = torch.full_like(weights[name], float("nan"))
+    save_file(weights, broken / "model.safetensors", metadata={"format": "pt"})
+    config = model_config(tiny_models)
+    config["dinov2"]["weights"] = str(broken)
+    result = run_prepare(vigor_world, tmp_path / "out", config, stages=("images", "dinov2"))
+    assert result.by_reason == {"non_finite_output": 32}
+    c = result.counts
+    assert c["input"] == c["written"] + c["quarantined"] and c["written"] == 0
