@@ -13,7 +13,7 @@ def main() -> None:
 
 
 @main.command()
-@click.option("--layout", type=click.Choice(["vigor"]), default="vigor", show_default=True,
+@click.option("--layout", type=click.Choice(["vigor", "dressd"]), default="vigor", show_default=True,
               help="On-disk layout to write.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output root.")
 @click.option("--panoramas", default=200, show_default=True, help="Cameras, spread over the cities.")
@@ -21,15 +21,17 @@ def main() -> None:
 @click.option("--workers", default=2, show_default=True, help="Render processes.")
 def synth(layout: str, out: str, panoramas: int, seed: int, workers: int) -> None:
     """Render a synthetic city into a real dataset layout (the truth goes to OUT/_synth/)."""
+    from pipeline.synth.dressd_layout import write_dressd_world
     from pipeline.synth.vigor_layout import write_vigor_world
 
-    info = write_vigor_world(out, panoramas=panoramas, seed=seed, workers=workers)
+    writer = write_vigor_world if layout == "vigor" else write_dressd_world
+    info = writer(out, panoramas=panoramas, seed=seed, workers=workers)
     click.echo(f"synth {layout}: {info['panoramas']} panoramas, {info['satellite']} satellite "
                f"tiles over {', '.join(info['cities'])} -> {out}")
 
 
 @main.command()
-@click.option("--dataset", type=click.Choice(["vigor"]), required=True)
+@click.option("--dataset", type=click.Choice(["vigor", "dressd"]), required=True)
 @click.option("--root", required=True, help="Dataset root: a local path or an fsspec URL.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--workers", default=2, show_default=True, help="LocalCluster worker processes.")
@@ -50,18 +52,25 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int) -> Non
 def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labels,
             max_error_rate, stages, dinov2_path, depth_path, overwrite, no_progress) -> None:
     """Preprocess a dataset into sharded WebDataset tars with Parquet indexes and a manifest."""
+    overrides = tuple(overrides) + ((f"labels={labels}",) if labels else ())
+    run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_error_rate, stages,
+            dinov2_path, depth_path, overwrite, no_progress)
+
+
+def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_error_rate, stages,
+            dinov2_path, depth_path, overwrite, no_progress, accept=None) -> None:
+    """Shared body of `prepare` and `build-cvfm`: config, source, the Dask job, the summary."""
     from pipeline.config import ConfigError, load_config
     from pipeline.jobs import prepare as run_prepare
     from pipeline.models import ModelError
-    from pipeline.sources.vigor import LayoutError, read_vigor
+    from pipeline.sources import read_source
+    from pipeline.sources.vigor import LayoutError
     from pipeline.summary import format_summary
 
     try:
         config = load_config(dataset, config_path, overrides)
     except ConfigError as err:
         raise click.UsageError(str(err)) from None
-    if labels:
-        config["labels"] = labels
     if max_error_rate is not None:
         config["max_error_rate"] = max_error_rate
     if dinov2_path:
@@ -69,8 +78,7 @@ def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labe
     if depth_path:
         config["height"]["weights"] = depth_path
     try:
-        source = read_vigor(root, config["labels"], config["semi_positives"],
-                            config["val_fraction"], config["split_seed"])
+        source = read_source(dataset, root, config, accept)
     except LayoutError as err:
         raise click.ClickException(str(err)) from None
 
@@ -86,8 +94,36 @@ def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labe
     except (ModelError, ValueError) as err:
         raise click.ClickException(str(err)) from None
     click.echo(format_summary(result, dataset))
+    if source.info.get("accept_list_unmatched"):
+        click.echo(f"  accept list: {len(source.info['accept_list_unmatched'])} entries match no pair",
+                   err=True)
     if result.manifest_path is None:
         sys.exit(1)
+
+
+@main.command("build-cvfm")
+@click.option("--root", required=True, help="DReSS-D root (local path or fsspec URL).")
+@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--max-distance", type=float, default=None, help="Valid-area radius in metres (default 30).")
+@click.option("--accept-list", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Keep only these pairs: one key (<City>_<panoid>) or panorama file name a line.")
+@click.option("--workers", default=2, show_default=True)
+@click.option("--scheduler", default=None)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
+@click.option("--overwrite", is_flag=True)
+@click.option("--no-progress", is_flag=True)
+def build_cvfm(root, out, max_distance, accept_list, workers, scheduler, overrides, overwrite,
+               no_progress) -> None:
+    """Build CVFM correspondence fields (ground pixel -> satellite pixel) from DReSS-D depth."""
+    from pathlib import Path
+
+    accept = None
+    if accept_list:
+        accept = {line.strip() for line in Path(accept_list).read_text().splitlines() if line.strip()}
+    if max_distance is not None:
+        overrides = (*overrides, f"max_distance_m={max_distance}")
+    run_job("cvfm", root, out, workers, scheduler, None, overrides, None, "images", None, None, overwrite,
+            no_progress, accept)
 
 
 @main.command()
@@ -116,9 +152,12 @@ def verify(manifest: str, no_decode: bool) -> None:
 @click.argument("manifest")
 @click.option("--key", default=None, help="Sample key (default: the first in the index).")
 @click.option("--out", "out_png", required=True, help="PNG to write.")
-def inspect(manifest: str, key: str | None, out_png: str) -> None:
-    """Draw one sample: panorama with compass marks, satellite crop with camera and north."""
-    from pipeline.inspect_sample import inspect_images
+@click.option("--matches", default=None, help="CVFM only: predicted matches (Parquet) to draw.")
+def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -> None:
+    """Draw one sample: panorama with compass marks, satellite crop with camera and north;
+    for CVFM, the ground pixels projected onto the satellite image (and matches, if given)."""
+    from pipeline.inspect_sample import inspect_cvfm, inspect_images
+    from pipeline.manifest import load_manifest
 
     if key is None:
         import fsspec
@@ -129,7 +168,10 @@ def inspect(manifest: str, key: str | None, out_png: str) -> None:
         with fsspec.open(shard_url(manifest, "index.parquet"), "rb") as f:
             key = pq.read_table(f, columns=["key"])["key"][0].as_py()
     try:
-        meta = inspect_images(manifest, key, out_png)
+        if load_manifest(manifest)["dataset"] == "cvfm":
+            meta = inspect_cvfm(manifest, key, out_png, matches)
+        else:
+            meta = inspect_images(manifest, key, out_png)
     except KeyError as err:
         raise click.ClickException(str(err.args[0])) from None
     click.echo(f"inspect: {key} ({meta['city']}) -> {out_png}")
@@ -173,3 +215,27 @@ def models_tiny(out: str, seed: int) -> None:
 
     for name, path in make_tiny_models(out, seed).items():
         click.echo(f"{name}: {path}")
+
+
+@main.command("evaluate-matches")
+@click.option("--cvfm", "manifest", required=True, help="CVFM manifest (from `pipeline build-cvfm`).")
+@click.option("--matches", default=None, help="Parquet: key, rank, grd_x, grd_y, sat_x, sat_y, score.")
+@click.option("--dense", default=None, help="Dense mode: .npz with one (h, w, 2) field per key.")
+@click.option("--n-matches", type=int, default=30, show_default=True, help="Top-N matches per pair.")
+@click.option("--topk-table", is_flag=True, help="Also N = 10, 20, ..., 100 (supplementary Tab. top-k).")
+@click.option("--out-csv", default=None, help="Write n_matches,pct_5px,pct_10px,pct_15px,valid.")
+def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -> None:
+    """Score matches on CVFM: % correct within 5/10/15 satellite px, and Valid."""
+    from pipeline.evaluate_matches import TOPK_TABLE, EvaluationError, evaluate, format_table, write_csv
+
+    if bool(matches) == bool(dense):
+        raise click.UsageError("give exactly one of --matches and --dense")
+    n_values = tuple(sorted({n_matches, *TOPK_TABLE})) if topk_table else (n_matches,)
+    try:
+        scores, info = evaluate(manifest, matches, dense, n_values)
+    except EvaluationError as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(format_table(scores, info))
+    if out_csv:
+        write_csv(out_csv, scores)
+        click.echo(f"csv: {out_csv}")

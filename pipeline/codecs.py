@@ -8,18 +8,22 @@ import json
 import cv2
 import numpy as np
 
+cv2.setNumThreads(1)  # one decode per loader process; parallelism comes from the workers
+
 
 class MemberError(ValueError):
     pass
 
 
-def decode_member(ext: str, data: bytes):
-    """JSON -> dict, jpg/png -> BGR uint8 array, npy -> array, npz -> dict of arrays."""
+def decode_member(ext: str, data: bytes, rgb: bool = False):
+    """JSON -> dict, jpg/png -> uint8 HWC array (BGR, or RGB with ``rgb``), npy -> array,
+    npz -> dict of arrays."""
     last = ext.rsplit(".", 1)[-1]
     if last == "json":
         return json.loads(data)
     if last in ("jpg", "jpeg", "png"):
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        flag = cv2.IMREAD_COLOR_RGB if rgb else cv2.IMREAD_COLOR
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
         if image is None:
             raise MemberError(f"member .{ext} does not decode as an image")
         return image

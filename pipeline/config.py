@@ -19,15 +19,29 @@ class ConfigError(ValueError):
 def load_config(dataset: str, path: str | None = None, overrides: tuple[str, ...] = ()) -> dict:
     """The dataset's default config (or ``path``) with ``key.sub=value`` overrides applied."""
     source = Path(path) if path else CONFIG_DIR / f"{dataset}.yaml"
-    if not source.is_file():
-        raise ConfigError(f"{source}: config file not found")
-    config = yaml.safe_load(source.read_text())
+    config = _read(source)
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected key=value (e.g. pano.height=256)")
         key, value = item.split("=", 1)
         set_key(config, key, yaml.safe_load(value))
     return config
+
+
+def _read(source: Path) -> dict:
+    """A YAML config; ``extends: NAME`` merges it over configs/NAME.yaml."""
+    if not source.is_file():
+        raise ConfigError(f"{source}: config file not found")
+    config = yaml.safe_load(source.read_text()) or {}
+    parent = config.pop("extends", None)
+    return _merge(_read(CONFIG_DIR / f"{parent}.yaml"), config) if parent else config
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def set_key(config: dict, dotted: str, value) -> None:

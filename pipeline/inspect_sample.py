@@ -92,3 +92,59 @@ def inspect_images(manifest_url: str, key: str, out_png: str) -> dict:
                       caption)
     cv2.imwrite(out_png, picture)
     return meta
+
+
+def projection_colours(h: int, w: int) -> np.ndarray:
+    """A colour per depth pixel: hue from the panorama column, brightness from the row."""
+    hue = np.tile((np.arange(w) * 180 // w).astype(np.uint8), (h, 1))
+    val = np.tile(np.linspace(255, 120, h).astype(np.uint8)[:, None], (1, w))
+    hsv = np.stack([hue, np.full_like(hue, 255), val], -1)
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+
+
+def draw_cvfm(pano: np.ndarray, sat: np.ndarray, field: np.ndarray, valid: np.ndarray,
+              matches: tuple[np.ndarray, np.ndarray] | None = None, threshold_px: float = 15.0):
+    """Panorama over satellite: the valid ground pixels and where they land, in the same colours;
+    with matches, a green (correct within ``threshold_px``) or red line per match."""
+    from pipeline.stages.cvfm import depth_grid
+    from viewbridge.metrics import ground_truth_at
+
+    h, w = valid.shape
+    colours = projection_colours(h, w)
+    gx, gy = depth_grid(h, w, (pano.shape[1], pano.shape[0]))
+    top, bottom = pano.copy(), sat.copy()
+    overlay_top, overlay_bottom = top.copy(), bottom.copy()
+    for (i, j) in zip(*np.nonzero(valid), strict=True):
+        c = tuple(int(v) for v in colours[i, j])
+        cv2.circle(overlay_top, (int(gx[i, j]), int(gy[i, j])), 1, c, -1)
+        cv2.circle(overlay_bottom, (int(field[i, j, 0]), int(field[i, j, 1])), 1, c, -1)
+    top = cv2.addWeighted(overlay_top, 0.6, top, 0.4, 0)
+    bottom = cv2.addWeighted(overlay_bottom, 0.6, bottom, 0.4, 0)
+    width = max(top.shape[1], bottom.shape[1])
+    canvas = np.zeros((top.shape[0] + bottom.shape[0], width, 3), np.uint8)
+    canvas[: top.shape[0], : top.shape[1]] = top
+    canvas[top.shape[0]:, : bottom.shape[1]] = bottom
+    if matches is not None:
+        grd, sat_xy = matches
+        gt, ok = ground_truth_at(grd, field, valid, (pano.shape[1], pano.shape[0]))
+        good = ok & (np.linalg.norm(sat_xy - gt, axis=1) <= threshold_px)
+        for (a, b), (c, d), g in zip(grd, sat_xy, good, strict=True):
+            cv2.line(canvas, (int(a), int(b)), (int(c), int(d) + top.shape[0]), GREEN if g else RED, 1,
+                     cv2.LINE_AA)
+    return canvas
+
+
+def inspect_cvfm(manifest_url: str, key: str, out_png: str, matches_path: str | None = None) -> dict:
+    from pipeline.evaluate_matches import load_predictions
+    from pipeline.stages.cvfm import decode_field
+
+    _, sample = read_sample(manifest_url, key)
+    meta = sample["json"]
+    sat = next(v for k, v in sample.items() if k.startswith("sat."))
+    field, valid = decode_field(sample["cvfm.npz"])
+    matches = load_predictions(matches_path).get(key) if matches_path else None
+    picture = draw_cvfm(sample["pano.jpg"], sat, field, valid, matches)
+    caption = (f"{key}  valid {meta['valid_fraction']:.1%} of depth pixels within {meta['max_distance_m']} m"
+               + (f"  {len(matches[0])} matches, green = within 15 px" if matches else ""))
+    cv2.imwrite(out_png, compose(picture, [], caption))
+    return meta

@@ -26,7 +26,7 @@ from pipeline import models
 from pipeline.config import MODEL_STAGES, config_hash, stage_hash
 from pipeline.model_stages import build_model_shard
 from pipeline.records import BadInput, QuarantineRow, Sample
-from pipeline.sample_builder import build_members, quarantine_from, sample_json
+from pipeline.sample_builder import BUILDERS, quarantine_from, sample_json
 from pipeline.shards import write_json_atomic, write_tar
 
 IMAGES = "images"
@@ -79,9 +79,10 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
     members, rows, quarantine = [], [], []
     bytes_by_member: Counter = Counter()
     url = plan.url(IMAGES)
+    build = BUILDERS[config["dataset"]]
     for sample in plan.samples:
         try:
-            row, sample_members = build_members(sample, config)
+            row, sample_members = build(sample, config)
         except BadInput as err:
             quarantine.append({**quarantine_from(sample, err).__dict__, "stage": IMAGES})
             continue

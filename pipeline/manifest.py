@@ -31,6 +31,17 @@ IMAGE_FIELDS = {
 }
 
 
+CVFM_FIELD = {
+    "meaning": "CVFM correspondence field: depth pixel (i, j) is the ground point ((j + 0.5) W / w, "
+               "(i + 0.5) H / h) of the stored panorama (w, h = depth_width, depth_height; W, H = "
+               "pano_width, pano_height); sat_xy_dpx[i, j] is its point in the stored satellite crop in "
+               "tenths of a pixel; valid[i, j] = 1 where the depth is a hit, the horizontal distance is "
+               "<= max_distance_m and the point is inside the crop (the valid area)",
+    "codec": "npz: sat_xy_dpx int16 (h, w, 2), valid uint8 (h, w)", "frame": "satellite pixels",
+    "stage": "images",
+}
+
+
 class ManifestError(ValueError):
     pass
 
@@ -114,6 +125,8 @@ def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], 
     sat_ext = f"sat.{config['sat']['codec']}"
     fields = {k: v for k, v in IMAGE_FIELDS.items() if k != "sat"}
     fields[sat_ext] = {**IMAGE_FIELDS["sat"], "codec": config["sat"]["codec"].upper()}
+    if config["dataset"] == "cvfm":
+        fields["cvfm.npz"] = CVFM_FIELD
     for stage, ms in stage_markers.items():
         fields.update(stage_fields(config, stage, ms))
     return {

@@ -108,3 +108,46 @@ def fetch_verified(url: str, sha256: str, nbytes: int) -> bytes:
     got = hashlib.sha256(data).hexdigest()
     raise ShardChecksumError(f"{url}: corrupted shard: {len(data)} bytes with sha256 {got[:16]}..., "
                              f"manifest expects {nbytes} bytes with sha256 {sha256[:16]}...")
+
+
+def default_stamp_dir() -> Path:
+    return Path(os.environ.get("VIEWBRIDGE_CACHE", Path.home() / ".cache" / "viewbridge")) / "verified"
+
+
+def local_path(url: str) -> str:
+    return url[len("file://"):] if url.startswith("file://") else url
+
+
+class LocalVerifier:
+    """Verify a local shard's sha256 once, then trust it while its size and mtime are unchanged.
+
+    Stamps live in ``folder`` (default ``$VIEWBRIDGE_CACHE/verified``); with ``always`` every open
+    re-hashes. Writing a shard changes its mtime, so a modified file is always re-checked.
+    """
+
+    def __init__(self, folder: Path | None = None, always: bool = False):
+        self.folder, self.always = folder or default_stamp_dir(), always
+
+    def _stamp(self, sha256: str) -> Path:
+        return self.folder / f"{sha256}.stamp"
+
+    def _signature(self, path: str) -> str:
+        st = os.stat(path)
+        return f"{os.path.realpath(path)}\n{st.st_size}\n{st.st_mtime_ns}"
+
+    def open(self, url: str, sha256: str, nbytes: int):
+        path = local_path(url)
+        stamp = self._stamp(sha256)
+        if not self.always and stamp.is_file() and stamp.read_text() == self._signature(path):
+            return open(path, "rb")
+        data = fetch_verified(url, sha256, nbytes)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            tmp = temp_name(stamp)
+            tmp.write_text(self._signature(path))
+            os.replace(tmp, stamp)
+        except OSError:
+            pass  # a read-only home: verification simply happens again next time
+        import io
+
+        return io.BytesIO(data)

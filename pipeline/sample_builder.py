@@ -7,9 +7,12 @@ import json
 import fsspec
 
 from pipeline import imageio
+from pipeline.depth import PRESETS, decode_depth
 from pipeline.records import BadInput, QuarantineRow, Sample
+from pipeline.stages import cvfm
 from pipeline.stages.panorama import align_panorama
 from pipeline.stages.satellite import gsd_crop
+from viewbridge import geometry
 
 
 def read_bytes(path: str) -> bytes:
@@ -33,9 +36,8 @@ def build_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[str, b
     pano, yaw = align_panorama(pano, sample.yaw, dst_hw)
     tile = imageio.decode(read_bytes(sample.sat_path), sample.sat_path,
                           tuple(config["source_sizes"]["sat"]))
-    scale = tile.shape[1] / config["source_sizes"]["sat"][1]
-    crop = gsd_crop(tile, sample.src_gsd, (sample.cam_x_src * scale, sample.cam_y_src * scale),
-                    sat_cfg["size"], sat_cfg["gsd"])
+    cam_src, src_gsd = satellite_geometry(sample, tile.shape[:2])
+    crop = gsd_crop(tile, src_gsd, cam_src, sat_cfg["size"], sat_cfg["gsd"])
     codec = sat_cfg["codec"]
     row = {
         "key": sample.key, "group": sample.group, "city": sample.city,
@@ -46,7 +48,7 @@ def build_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[str, b
         "pano_height": dst_hw[0], "pano_width": dst_hw[1], "sat_size": sat_cfg["size"],
         "sat_valid_x0": crop.valid_box[0], "sat_valid_y0": crop.valid_box[1],
         "sat_valid_x1": crop.valid_box[2], "sat_valid_y1": crop.valid_box[3],
-        "src_cam_x": sample.cam_x_src, "src_cam_y": sample.cam_y_src, "src_gsd": sample.src_gsd,
+        "src_cam_x": cam_src[0], "src_cam_y": cam_src[1], "src_gsd": src_gsd,
     }
     members = [
         ("pano.jpg", imageio.encode(pano, "jpg", pano_cfg["jpeg_quality"])),
@@ -56,9 +58,59 @@ def build_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[str, b
     return row, members
 
 
+def read_corner_box(path: str) -> tuple[float, float, float, float]:
+    """(tl_lon, tl_lat, br_lon, br_lat) from a DReSS-D tl_pos.txt; BadInput unless a valid box."""
+    text = read_bytes(path).decode("utf-8", errors="replace")
+    try:
+        (tl_lon, tl_lat), (br_lon, br_lat) = [tuple(float(v) for v in line.split())
+                                              for line in text.strip().splitlines()]
+    except ValueError:
+        raise BadInput("bad_geo", f"{path}: expected 'tl_lon tl_lat' and 'br_lon br_lat' on two lines, "
+                                  f"got {text[:60]!r}") from None
+    if not (-180 <= tl_lon < br_lon <= 180 and 90 >= tl_lat > br_lat >= -90):
+        raise BadInput("bad_geo", f"{path}: corners ({tl_lon}, {tl_lat}) / ({br_lon}, {br_lat}) are not a "
+                                  "north-up box (top-left west and north of bottom-right)")
+    return tl_lon, tl_lat, br_lon, br_lat
+
+
+def satellite_geometry(sample: Sample, tile_hw: tuple[int, int]) -> tuple[tuple[float, float], float]:
+    """Camera pixel and GSD of the source satellite image: from the labels, or a corner box."""
+    if "tl_pos" not in sample.extra:
+        return (sample.cam_x_src, sample.cam_y_src), sample.src_gsd
+    box = read_corner_box(sample.extra["tl_pos"])
+    gx, gy = geometry.box_gsd(*box, tile_hw[1], tile_hw[0])
+    if abs(gx - gy) > 0.02 * gx:
+        raise BadInput("bad_geo", f"{sample.extra['tl_pos']}: pixels are {gx:.4f} m wide but {gy:.4f} m "
+                                  "tall; expected a square-pixel north-up tile")
+    cam = geometry.lonlat_to_box_pixel(sample.lon, sample.lat, *box, tile_hw[1], tile_hw[0])
+    return (float(cam[0]), float(cam[1])), (gx + gy) / 2
+
+
 def sample_json(row: dict) -> bytes:
     return json.dumps(row, sort_keys=True).encode()
 
 
 def quarantine_from(sample: Sample, err: BadInput) -> QuarantineRow:
     return QuarantineRow(sample.key, err.detail.split(": ", 1)[0], err.reason, err.detail)
+
+
+def build_cvfm_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[str, bytes]]]:
+    """The images of a pair plus its correspondence field and quality statistics."""
+    row, members = build_members(sample, config)
+    spec = PRESETS[config["depth_format"]]
+    depth = decode_depth(read_bytes(sample.extra["depth"]), sample.extra["depth"], spec,
+                         tuple(config["source_sizes"]["depth"]))
+    sx, sy, dist, valid = cvfm.correspondence_field(
+        depth, (row["pano_width"], row["pano_height"]), (row["cam_x"], row["cam_y"]), row["gsd"],
+        row["sat_size"], float(config["max_distance_m"]), row["yaw"])
+    stats = cvfm.field_stats(dist, valid)
+    if stats["valid_fraction"] < float(config["min_valid_fraction"]):
+        raise BadInput("low_valid_area", f"{sample.extra['depth']}: {stats['valid_fraction']:.2%} of the "
+                                         f"depth pixels are valid within {config['max_distance_m']} m "
+                                         f"(min_valid_fraction {config['min_valid_fraction']})")
+    row.update(stats, depth_height=depth.shape[0], depth_width=depth.shape[1],
+               max_distance_m=float(config["max_distance_m"]))
+    return row, [*members, ("cvfm.npz", cvfm.encode_field(sx, sy, valid))]
+
+
+BUILDERS = {"vigor": build_members, "dressd": build_members, "cvfm": build_cvfm_members}

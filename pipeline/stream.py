@@ -13,10 +13,12 @@ already consumed.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import random
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +28,7 @@ from webdataset.filters import _shuffle
 
 from pipeline.codecs import decode_member
 from pipeline.manifest import load_manifest, shard_url
-from pipeline.remote import ShardCache, check_relative_url, fetch_verified
+from pipeline.remote import LocalVerifier, ShardCache, check_relative_url, fetch_verified, is_local
 from pipeline.shards import iter_samples
 from pipeline.stages.features import decode_tokens
 from viewbridge import geometry
@@ -62,6 +64,8 @@ class StreamConfig:
     cache_dir: str | None = None
     cache_bytes: int | None = None
     allow_unsafe: bool = False
+    decode_threads: int = 1  # decode a batch's samples in threads (OpenCV releases the GIL)
+    verify: str = "once"  # local shards: "once" (re-hash only when changed) | "always"
 
 
 @dataclass
@@ -88,9 +92,9 @@ def yaw_limit(orientation: str) -> float:
 def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]:
     """(manifest, shards of the split in manifest order, field -> member extension)."""
     manifest = load_manifest(config.manifest_url, allow_unsafe=config.allow_unsafe)
-    if config.split not in manifest["splits"]:
+    if config.split != "all" and config.split not in manifest["splits"]:
         raise StreamError(f"{config.manifest_url}: no split {config.split!r}; "
-                          f"available: {', '.join(sorted(manifest['splits']))}")
+                          f"available: all, {', '.join(sorted(manifest['splits']))}")
     yaw_limit(config.orientation)
     members = {}
     for f in config.fields:
@@ -103,7 +107,8 @@ def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]
         members[f] = ext
     members.setdefault("meta", "json")
     stages = {manifest["fields"][ext]["stage"] for ext in members.values()}
-    groups = set(manifest["splits"][config.split])
+    groups = ({s["group"] for s in manifest["shards"]} if config.split == "all"
+              else set(manifest["splits"][config.split]))
     by_name: dict[str, dict] = {}
     for entry in manifest["shards"]:
         if entry["group"] in groups:
@@ -197,12 +202,16 @@ def dist_info(rank: int | None, world: int | None) -> tuple[int, int]:
 
 
 class _Opener:
+    """Remote shards: verified on every fetch (or once, on cache fill). Local shards: verified once
+    and trusted while unchanged (``verify="always"`` re-hashes every read)."""
+
     def __init__(self, config: StreamConfig):
         self.cache = ShardCache(config.cache_dir, config.cache_bytes) if config.cache_dir else None
+        self.local = LocalVerifier(always=config.verify == "always")
 
     def open(self, url: str, sha256: str, nbytes: int):
-        import io
-
+        if is_local(url):
+            return self.local.open(url, sha256, nbytes)
         if self.cache:
             return open(self.cache.get(url, sha256, nbytes), "rb")
         return io.BytesIO(fetch_verified(url, sha256, nbytes))
@@ -270,18 +279,29 @@ class ShardStream(IterableDataset):
             rng = random.Random(f"{self.config.seed}/{self.epoch}/{self.rank}/{worker}")
             raw = _shuffle(raw, bufsize=self.config.shuffle_buffer,
                            initial=self.config.shuffle_buffer, rng=rng)
+        pool = ThreadPoolExecutor(self.config.decode_threads) if self.config.decode_threads > 1 else None
+
+        def decode(batch: list[dict]) -> dict:
+            def one(item):
+                return decode_sample(item, self.members, self.config, self.epoch)
+
+            return collate(list(pool.map(one, batch)) if pool else [one(i) for i in batch])
+
         batch, skipped = [], 0
-        for item in raw:
-            batch.append(item)
-            if len(batch) == self.config.batch_size:
-                if skipped < self.skip_batches[worker]:
-                    skipped += 1
-                else:
-                    yield collate([decode_sample(i, self.members, self.config, self.epoch)
-                                   for i in batch])
-                batch = []
-        if batch and skipped >= self.skip_batches[worker]:
-            yield collate([decode_sample(i, self.members, self.config, self.epoch) for i in batch])
+        try:
+            for item in raw:
+                batch.append(item)
+                if len(batch) == self.config.batch_size:
+                    if skipped < self.skip_batches[worker]:
+                        skipped += 1
+                    else:
+                        yield decode(batch)
+                    batch = []
+            if batch and skipped >= self.skip_batches[worker]:
+                yield decode(batch)
+        finally:
+            if pool:
+                pool.shutdown()
 
 
 def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epoch: int) -> dict:
@@ -291,10 +311,10 @@ def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epo
     out = {"key": item["key"], "is_pad": item["is_pad"], "meta": meta}
     for f, ext in members.items():
         if f != "meta":
-            out[f] = decode_member(ext, raw[ext])
+            out[f] = decode_member(ext, raw[ext], rgb=True)
             scale = f"{f}.scale.npy"
             if scale in raw:
-                out[f] = decode_tokens(out[f], decode_member(scale, raw[scale]))
+                out[f] = decode_tokens(out[f], decode_member(scale, raw[scale])).astype(np.float16)
     limit = yaw_limit(config.orientation)
     yaw = float(meta["yaw"])
     if limit > 0:
@@ -329,10 +349,13 @@ def roll_views(sample: dict, meta: dict, rng: np.random.Generator, limit: float)
     return float(geometry.wrap_degrees(float(meta["yaw"]) - shift / units * 360.0))
 
 
-def _image_tensor(images: list[np.ndarray]) -> torch.Tensor:
-    """BGR uint8 HWC -> RGB float32 CHW in [0, 1]."""
-    stacked = np.stack(images)[..., ::-1].transpose(0, 3, 1, 2)
-    return torch.from_numpy(np.ascontiguousarray(stacked)).float().div_(255.0)
+def image_tensor(images: list[np.ndarray]) -> torch.Tensor:
+    """RGB uint8 HWC images -> one channels-last (B, H, W, 3) uint8 tensor (a plain copy).
+
+    Images stay uint8 and channels-last, features float16: the least to copy between processes
+    and to the GPU; the model permutes and converts on its own device.
+    """
+    return torch.from_numpy(np.stack(images))
 
 
 def collate(samples: list[dict]) -> dict:
@@ -340,10 +363,10 @@ def collate(samples: list[dict]) -> dict:
                    "is_pad": torch.tensor([s["is_pad"] for s in samples])}
     for f in ("pano", "sat"):
         if f in samples[0]:
-            batch[f] = _image_tensor([s[f] for s in samples])
-    for f in ("grd_dino", "sat_dino", "height"):
+            batch[f] = image_tensor([s[f] for s in samples])
+    for f in ("grd_dino", "sat_dino", "height"):  # float16 as stored: half the bytes to move
         if f in samples[0]:
-            batch[f] = torch.from_numpy(np.stack([s[f] for s in samples]).astype(np.float32))
+            batch[f] = torch.from_numpy(np.stack([s[f] for s in samples]).astype(np.float16, copy=False))
     if "height_layer" in samples[0]:
         layers = np.stack([s["height_layer"] for s in samples]).astype(np.int64)
         batch["height_layer"] = torch.from_numpy(layers)
@@ -397,14 +420,22 @@ class StreamLoader:
         for batch in loader:
             self.batches_done += 1
             yield batch
+        self.batches_done = 0  # a finished pass: the next one replays the epoch (set_epoch to move on)
 
 
 def open_stream(manifest_url: str, split: str, fields=("pano", "sat", "meta"), batch_size: int = 24,
                 shuffle: bool = True, seed: int = 0, epoch: int = 0, num_workers: int = 0,
                 orientation: str = "known", rank: int | None = None, world_size: int | None = None,
                 even: str = "pad", cache_dir: str | None = None, cache_bytes: int | None = None,
-                shuffle_buffer: int = 256, allow_unsafe: bool = False) -> StreamLoader:
-    """A resumable, distributed-aware stream of batches over one split of a prepared dataset."""
+                shuffle_buffer: int = 256, allow_unsafe: bool = False,
+                decode_threads: int = 1, verify: str = "once") -> StreamLoader:
+    """A resumable, distributed-aware stream of batches over one split of a prepared dataset.
+
+    ``num_workers`` DataLoader processes split the rank's samples; ``decode_threads`` decode a
+    batch in threads inside each process, which avoids copying decoded images between processes
+    (often the faster way to use a few cores).
+    """
     config = StreamConfig(manifest_url, split, tuple(fields), batch_size, shuffle, seed,
-                          str(orientation), even, shuffle_buffer, cache_dir, cache_bytes, allow_unsafe)
+                          str(orientation), even, shuffle_buffer, cache_dir, cache_bytes, allow_unsafe,
+                          decode_threads, verify)
     return StreamLoader(config, epoch, num_workers, rank, world_size)

@@ -17,6 +17,14 @@ from pipeline.jobs import prepare
 from pipeline.sources.vigor import read_vigor
 from pipeline.synth.vigor_layout import write_vigor_world
 
+@pytest.fixture(scope="session", autouse=True)
+def private_cache(tmp_path_factory):
+    """Verification stamps and caches of the tests stay out of the user's home."""
+    import os
+
+    os.environ["VIEWBRIDGE_CACHE"] = str(tmp_path_factory.mktemp("vb-cache"))
+
+
 SMALL = ("shard_size=3", "pano.height=128", "pano.width=256", "sat.size=128", "sat.gsd=0.6")
 
 
@@ -107,3 +115,20 @@ def model_config(tiny_models: dict, *extra: str) -> dict:
     config["dinov2"]["weights"] = tiny_models["dinov2"]
     config["height"]["weights"] = tiny_models["depth-anything"]
     return config
+
+
+@pytest.fixture(scope="session")
+def dressd_world(tmp_path_factory) -> Path:
+    from pipeline.synth.dressd_layout import write_dressd_world
+
+    root = tmp_path_factory.mktemp("dressd_world")
+    write_dressd_world(root, panoramas=12, seed=0, workers=2)
+    return root
+
+
+def run_source(dataset: str, root: Path, out: Path, *overrides: str, accept=None, **kw):
+    from pipeline.sources import read_source
+
+    config = load_config(dataset, overrides=overrides)
+    return prepare(read_source(dataset, str(root), config, accept), config, out, workers=2,
+                   progress=False, **kw)

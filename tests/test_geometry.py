@@ -116,3 +116,25 @@ def test_centred_crop_keeps_centre():
     scale, offset = g.centred_crop_transform(640, 0.111262, 630, 0.12)
     assert scale * 320 + offset == pytest.approx(315)
     assert scale == pytest.approx(0.111262 / 0.12)
+
+
+def test_box_gsd_matches_web_mercator_tile():
+    # A zoom-19 Mercator tile of 1280 px around Sydney: GSD from its corners = Mercator's.
+    lat, lon, size, zoom = -33.8688, 151.2093, 1280, 19
+    cx, cy = g.latlon_to_mercator_px(lat, lon, zoom)
+    tl_lat, tl_lon = g.mercator_px_to_latlon(cx - size / 2, cy - size / 2, zoom)
+    br_lat, br_lon = g.mercator_px_to_latlon(cx + size / 2, cy + size / 2, zoom)
+    gx, gy = g.box_gsd(tl_lon, tl_lat, br_lon, br_lat, size, size)
+    assert gx == pytest.approx(g.mercator_gsd(lat, zoom), rel=4e-3)
+    assert gy == pytest.approx(gx, rel=1e-2)  # ellipsoid: north and east radii differ
+    x, y = g.lonlat_to_box_pixel(lon, lat, tl_lon, tl_lat, br_lon, br_lat, size, size)
+    assert (x, y) == pytest.approx((640, 640), abs=0.5)
+
+
+def test_pano_to_sat_projection_facts():
+    # A point 10 m away due east at the horizon lands 10/gsd px right of the camera.
+    sx, sy, dist = g.pano_to_sat(3 * W / 4, H / 2, 10.0, (W, H), (320, 320), 0.1)
+    assert (sx, sy, dist) == pytest.approx((420, 320, 10))
+    # Due north, 45 deg below the horizon, range 2*sqrt(2): 2 m north.
+    sx, sy, dist = g.pano_to_sat(W / 2, 3 * H / 4, 2 * math.sqrt(2), (W, H), (320, 320), 0.1)
+    assert (sx, sy, dist) == pytest.approx((320, 300, 2))

@@ -89,6 +89,14 @@ def test_resume_mid_epoch_repeats_and_skips_nothing(dataset, workers):
     assert head + tail == full
 
 
+def test_a_loader_can_be_iterated_again(dataset):
+    loader = open_stream(str(dataset / "manifest.json"), "same_area/test", fields=("meta",), batch_size=3)
+    first = [b["key"] for b in loader]
+    assert first and [b["key"] for b in loader] == first
+    loader.set_epoch(1)
+    assert sorted(k for b in loader for k in b["key"]) == sorted(k for ks in first for k in ks)
+
+
 def test_unknown_orientation_labels_match_the_pixel_roll(dataset):
     url = str(dataset / "manifest.json")
     known = {k: (p, c, t) for b in open_stream(url, "same_area/test", fields=("pano", "meta"),
@@ -100,10 +108,11 @@ def test_unknown_orientation_labels_match_the_pixel_roll(dataset):
         for k, pano, yaw, r, t, gsd, size in zip(b["key"], b["pano"], b["yaw"], b["R"], b["t"], b["gsd"],
                                                  b["sat_size"], strict=True):
             ref, cam_xy, t_known = known[k]
-            width = ref.shape[-1]
+            assert ref.shape[-1] == 3  # channels-last uint8 RGB
+            width = ref.shape[1]
             shift = -float(yaw) / 360 * width  # the roll that the label says was applied
             assert abs(shift - round(shift)) < 1e-3
-            assert np.array_equal(pano.numpy(), np.roll(ref.numpy(), int(round(shift)), axis=-1))
+            assert np.array_equal(pano.numpy(), np.roll(ref.numpy(), int(round(shift)), axis=1))
             cam_en = np.array([(cam_xy[0] - size / 2) * gsd, -(cam_xy[1] - size / 2) * gsd])
             # t = -R c, not -c: the camera maps to the ground-frame origin.
             np.testing.assert_allclose(r.numpy() @ cam_en + t.numpy(), 0, atol=1e-4)

@@ -208,3 +208,47 @@ def bev_grid(n: int = 41, extent_m: float = 71.0) -> np.ndarray:
     axis = np.linspace(-extent_m / 2, extent_m / 2, n)
     east, north = np.meshgrid(axis, axis[::-1])
     return np.stack([east, north], axis=-1)
+
+
+# ---------------------------------------------------------------- geo boxes (DReSS-D tiles)
+WGS84_A = 6378137.0
+WGS84_E2 = 6.69437999014e-3
+
+
+def metres_per_degree(lat_deg: float) -> tuple[float, float]:
+    """Ground metres per degree of longitude and of latitude at a latitude (WGS-84 ellipsoid)."""
+    phi = math.radians(lat_deg)
+    w = 1 - WGS84_E2 * math.sin(phi) ** 2
+    prime_vertical = WGS84_A / math.sqrt(w)
+    meridional = WGS84_A * (1 - WGS84_E2) / w**1.5
+    return math.radians(1) * prime_vertical * math.cos(phi), math.radians(1) * meridional
+
+
+def box_gsd(tl_lon: float, tl_lat: float, br_lon: float, br_lat: float, width: int,
+            height: int) -> tuple[float, float]:
+    """Metres per pixel (east, north) of a north-up image spanning the corner box."""
+    m_lon, m_lat = metres_per_degree((tl_lat + br_lat) / 2)
+    return abs(br_lon - tl_lon) * m_lon / width, abs(tl_lat - br_lat) * m_lat / height
+
+
+def lonlat_to_box_pixel(lon: ArrayLike, lat: ArrayLike, tl_lon: float, tl_lat: float, br_lon: float,
+                        br_lat: float, width: int, height: int):
+    """Pixel coordinates in a north-up image whose corners are (tl, br): a linear map."""
+    x = (np.asarray(lon) - tl_lon) / (br_lon - tl_lon) * width
+    y = (np.asarray(lat) - tl_lat) / (br_lat - tl_lat) * height
+    return x, y
+
+
+# ---------------------------------------------------------------- ground pixels -> satellite
+def pano_points(x: ArrayLike, y: ArrayLike, range_m: ArrayLike, width: int, height: int,
+                yaw_deg: float = 0.0) -> np.ndarray:
+    """ENU points (..., 3), camera at the origin, of panorama pixels with ray ranges (metres)."""
+    return pano_pixel_to_ray(x, y, width, height, yaw_deg) * np.asarray(range_m)[..., None]
+
+
+def pano_to_sat(x: ArrayLike, y: ArrayLike, range_m: ArrayLike, pano_wh: tuple[int, int],
+                cam_xy: tuple[float, float], gsd: float, yaw_deg: float = 0.0):
+    """Satellite pixel (x, y) and horizontal distance (m) of panorama pixels with known range."""
+    p = pano_points(x, y, range_m, pano_wh[0], pano_wh[1], yaw_deg)
+    sx, sy = enu_to_sat_pixel(p[..., 0], p[..., 1], cam_xy[0], cam_xy[1], gsd)
+    return sx, sy, np.hypot(p[..., 0], p[..., 1])

@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 
 import fsspec
 
-from pipeline.records import QuarantineRow, Sample, in_validation_fold
+from pipeline.records import QuarantineRow, Sample
+from pipeline.sources.common import protocol_roles
 from viewbridge import geometry
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
@@ -146,16 +147,8 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                     entry["cross_area"] = True
         for panoid, entry in entries.items():
             key = f"{city}_{panoid}"
-            roles = {"same_area": entry.get("same_area", ""), "cross_area": ""}
-            if roles["same_area"] == "train" and in_validation_fold("same_area", split_seed, key,
-                                                                     val_fraction):
-                roles["same_area"] = "val"
-            if entry.get("cross_area"):
-                if city in CROSS_AREA_TRAIN:
-                    is_val = in_validation_fold("cross_area", split_seed, key, val_fraction)
-                    roles["cross_area"] = "val" if is_val else "train"
-                else:
-                    roles["cross_area"] = "test"
+            roles = protocol_roles(key, city, entry.get("same_area", ""), bool(entry.get("cross_area")),
+                                   CROSS_AREA_TRAIN, split_seed, val_fraction)
             pano = entry["pano"]
             _, lat, lon, _ = pano.split(",")
             for k, (sat, d_row, d_col) in enumerate(entry["sats"][: 4 if semi_positives else 1]):

@@ -9,26 +9,20 @@ lines (positive + 3 semi-positives). The true scene goes to ``_synth/`` for test
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
-import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
-from pipeline.synth.city import City, build_city, street_positions
+from pipeline.synth.city import build_city, street_positions
+from pipeline.synth.common import SCENES, panoid, run_pool, save_scene, write_lines
 from pipeline.synth.render import render_ortho, render_panorama
 from pipeline.synth.world import VIGOR_CITY_LON, WorldFrame, latitude_for_gsd
 from viewbridge import geometry
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
 PANO_W, PANO_H, TILE = 2048, 1024, 640
-PANOID_CHARS = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_"
-
-_CITIES: dict[str, City] = {}  # filled before the render pool forks
 
 
 @dataclass
@@ -44,10 +38,6 @@ class Camera:
     @property
     def filename(self) -> str:
         return f"{self.panoid},{self.lat:.6f},{self.lon:.6f},.jpg"
-
-
-def _panoid(rng: np.random.Generator) -> str:
-    return "".join(rng.choice(list(PANOID_CHARS), 22))
 
 
 def _tile_name(lat: float, lon: float) -> str:
@@ -70,19 +60,14 @@ def _label_tiles(city: str, frame: WorldFrame, cam: Camera):
 
 def _render_pano(job):
     city, east, north, height, path, quality = job
-    r = render_panorama(_CITIES[city], east, north, height, PANO_W, PANO_H)
+    r = render_panorama(SCENES[city], east, north, height, PANO_W, PANO_H)
     cv2.imwrite(path, r.image, [cv2.IMWRITE_JPEG_QUALITY, quality])
 
 
 def _render_tile(job):
     city, frame, lat, lon, path = job
     east, north = frame.tile_pixel_grid(lat, lon, TILE)
-    cv2.imwrite(path, render_ortho(_CITIES[city], east, north))
-
-
-def _write_lines(path: Path, lines: list[str]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))  # VIGOR's split files have no trailing newline
+    cv2.imwrite(path, render_ortho(SCENES[city], east, north))
 
 
 def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, workers: int = 2,
@@ -98,13 +83,13 @@ def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, work
         frame = WorldFrame(latitude_for_gsd(geometry.VIGOR_GSD[city]), VIGOR_CITY_LON[city])
         half = 20.0 + 6.0 * np.sqrt(max(count, 1))  # camera area grows with the count
         scene = build_city(rng, (-half - 110, half + 110, -half - 110, half + 110))
-        _CITIES[city] = scene
+        SCENES[city] = scene
         cams = []
         for east, north in street_positions(rng, scene, (-half, half, -half, half), count):
             lat, lon = frame.to_latlon(east, north)
             lat, lon = round(float(lat), 6), round(float(lon), 6)  # as written in the file name
             e, n = frame.to_enu(lat, lon)
-            cams.append(Camera(city, _panoid(rng), lat, lon, float(e), float(n),
+            cams.append(Camera(city, panoid(rng), lat, lon, float(e), float(n),
                                float(rng.uniform(2.0, 3.0))))
         (out / city / "panorama").mkdir(parents=True, exist_ok=True)
         (out / city / "satellite").mkdir(parents=True, exist_ok=True)
@@ -125,14 +110,8 @@ def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, work
             tile_jobs.append((city, frame, lat, lon, str(out / city / "satellite" / name)))
         _write_splits(out, city, lines, sorted(tiles), rng)
         truth["cities"][city] = {"lat0": frame.lat0, "lon0": frame.lon0, "gsd0": frame.gsd0}
-        _save_scene(out, city, scene)
-    ctx = mp.get_context("fork")
-    with ProcessPoolExecutor(max_workers=max(workers, 1), mp_context=ctx) as pool:
-        jobs = [(_render_tile, j) for j in tile_jobs] + [(_render_pano, j) for j in pano_jobs]
-        futures = [pool.submit(fn, j) for fn, j in jobs]
-        for f in tqdm(futures, desc="render", unit="img", disable=not os.isatty(2)):
-            f.result()
-    _CITIES.clear()
+        save_scene(out, city, scene)
+    run_pool([(_render_tile, j) for j in tile_jobs] + [(_render_pano, j) for j in pano_jobs], workers)
     (out / "_synth").mkdir(exist_ok=True)
     (out / "_synth" / "truth.json").write_text(json.dumps(truth, indent=1))
     return {"panoramas": len(pano_jobs), "satellite": len(tile_jobs), "cities": list(cities)}
@@ -147,10 +126,10 @@ def _write_splits(out: Path, city: str, lines: list[str], tiles: list[str], rng)
     for folder, suffix, convert in (("splits", "", _as_integer_deltas),
                                     ("splits__corrected", "__corrected", lambda s: s)):
         base = out / folder / city
-        _write_lines(base / "satellite_list.txt", tiles)
-        _write_lines(base / f"same_area_balanced_train{suffix}.txt", [convert(s) for s in train])
-        _write_lines(base / f"same_area_balanced_test{suffix}.txt", [convert(s) for s in test])
-        _write_lines(base / f"pano_label_balanced{suffix}.txt",
+        write_lines(base / "satellite_list.txt", tiles)
+        write_lines(base / f"same_area_balanced_train{suffix}.txt", [convert(s) for s in train])
+        write_lines(base / f"same_area_balanced_test{suffix}.txt", [convert(s) for s in test])
+        write_lines(base / f"pano_label_balanced{suffix}.txt",
                      original if not suffix else lines)
 
 
@@ -160,9 +139,3 @@ def _as_integer_deltas(line: str) -> str:
     for k in (2, 3, 5, 6, 8, 9, 11, 12):
         f[k] = str(int(float(f[k])))
     return " ".join(f)
-
-
-def _save_scene(out: Path, city: str, scene: City) -> None:
-    (out / "_synth").mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out / "_synth" / f"{city}_scene.npz", boxes=scene.boxes, kinds=scene.kinds,
-                        origin_en=np.asarray(scene.origin_en))

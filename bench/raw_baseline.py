@@ -1,0 +1,40 @@
+"""The raw-file baseline: a loader that reads VIGOR the way FG2 and CCVPE do.
+
+Per sample it opens the full-resolution panorama JPEG and satellite PNG, decodes them, resizes
+them to the model sizes and converts them to tensors, yielding the same batch layout as
+``pipeline.stream`` (uint8 RGB channels-last images, camera pixel, GSD, yaw). For comparisons only.
+"""
+
+from __future__ import annotations
+
+import cv2
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from pipeline.sources.vigor import read_vigor
+from pipeline.stages.satellite import gsd_crop
+
+
+class RawVigor(Dataset):
+    def __init__(self, root: str, pano_hw=(714, 1428), sat_size: int = 630, sat_gsd: float = 0.12):
+        self.samples = read_vigor(root).samples
+        self.pano_hw, self.sat_size, self.sat_gsd = pano_hw, sat_size, sat_gsd
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> dict:
+        s = self.samples[i]
+        pano = cv2.imread(s.pano_path, cv2.IMREAD_COLOR)
+        pano = cv2.resize(pano, (self.pano_hw[1], self.pano_hw[0]), interpolation=cv2.INTER_AREA)
+        tile = cv2.imread(s.sat_path, cv2.IMREAD_COLOR)
+        crop = gsd_crop(tile, s.src_gsd, (s.cam_x_src, s.cam_y_src), self.sat_size, self.sat_gsd)
+        return {"key": s.key,  # the stream's layout: channels-last uint8 RGB
+                "pano": torch.from_numpy(cv2.cvtColor(pano, cv2.COLOR_BGR2RGB)),
+                "sat": torch.from_numpy(cv2.cvtColor(crop.image, cv2.COLOR_BGR2RGB)),
+                "cam_xy": torch.tensor([crop.cam_x, crop.cam_y], dtype=torch.float32),
+                "gsd": torch.tensor(crop.gsd, dtype=torch.float32), "yaw": torch.tensor(s.yaw)}
+
+
+def raw_loader(root: str, batch_size: int = 24, num_workers: int = 0, **kw) -> DataLoader:
+    return DataLoader(RawVigor(root, **kw), batch_size=batch_size, shuffle=True, num_workers=num_workers)

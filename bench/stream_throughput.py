@@ -1,0 +1,154 @@
+"""Stream throughput, all in one run: our stream (images; cached features; over HTTP from
+127.0.0.1), the raw-file baseline (FG2/CCVPE style), the bare floor (decoding the same stored
+members in a tight loop), and MosaicML streaming on the same samples converted to MDS.
+
+    .venv/bin/python bench/stream_throughput.py [--panoramas 160] [--mds-python /tmp/mds-venv/bin/python]
+
+MosaicML streaming runs from its own virtual environment (never a project dependency); pass its
+interpreter with --mds-python, or it is skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import socket
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import torch
+from transformers import Dinov2Config, Dinov2Model
+
+from bench.raw_baseline import raw_loader
+from pipeline.codecs import decode_member
+from pipeline.config import load_config
+from pipeline.jobs import prepare
+from pipeline.sources.vigor import read_vigor
+from pipeline.stream import image_tensor, open_stream
+from pipeline.synth.vigor_layout import write_vigor_world
+
+BATCH = 16
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+ALL_CORES = sorted(os.sched_getaffinity(0))
+
+
+def rate(make_loader, workers: int, passes: int = 3) -> float:
+    """Samples/s; 0 workers (one process, one thread) runs pinned to one core, else on all cores."""
+    os.sched_setaffinity(0, ALL_CORES[:1] if workers == 0 else ALL_CORES)
+    for _ in make_loader():  # warm-up: page cache, worker start-up
+        pass
+    n, start = 0, time.perf_counter()
+    for _ in range(passes):
+        for b in make_loader():
+            n += len(b["key"])
+    value = n / (time.perf_counter() - start)
+    os.sched_setaffinity(0, ALL_CORES)
+    return value
+
+
+def floor(shard_dirs: list[Path], exts: tuple[str, ...]) -> float:
+    """Decode the stored members (already in memory) in a tight loop, as the stream would."""
+    blobs, keys = [], set()
+    for shard_dir in shard_dirs:
+        for tar_path in sorted(shard_dir.rglob("*.tar")):
+            with tarfile.open(tar_path) as tar:
+                for m in tar:
+                    key, _, ext = m.name.partition(".")
+                    keys.add(key)
+                    if ext in exts:
+                        blobs.append((ext, tar.extractfile(m).read()))
+    os.sched_setaffinity(0, ALL_CORES[:1])
+    start = time.perf_counter()
+    for ext, data in blobs:
+        value = decode_member(ext, data, rgb=True)
+        if ext.endswith(("jpg", "png")):
+            image_tensor([value])
+        elif ext.endswith("npy"):
+            torch.from_numpy(value)
+    value = len(keys) / (time.perf_counter() - start)
+    os.sched_setaffinity(0, ALL_CORES)
+    return value
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--panoramas", type=int, default=160)
+    ap.add_argument("--work", default="/tmp/vb-bench-stream")
+    ap.add_argument("--mds-python", default=None)
+    args = ap.parse_args()
+    work = Path(args.work)
+    world = work / "world"
+    if not (world / "_synth" / "truth.json").exists():
+        write_vigor_world(world, panoramas=args.panoramas, seed=0, workers=2)
+    model_dir = work / "dinov2-wide"
+    if not model_dir.exists():
+        torch.manual_seed(0)
+        Dinov2Model(Dinov2Config(hidden_size=768, num_hidden_layers=1, num_attention_heads=12,
+                                 intermediate_size=768, patch_size=14)).save_pretrained(model_dir)
+    results = {}
+    for codec in ("png", "jpg"):
+        data = work / f"ds-{codec}"
+        config = load_config("vigor", overrides=(f"sat.codec={codec}", "shard_size=32",
+                                                 "dinov2.pano_input=[322,644]", "dinov2.sat_input=[322,322]"))
+        config["dinov2"]["weights"] = str(model_dir)
+        stages = ("images", "dinov2") if codec == "jpg" else ("images",)
+        prepare(read_vigor(str(world)), config, data, workers=2, progress=False, stages=stages)
+        url = str(data / "manifest.json")
+        image_fields = ("pano", "sat", "meta")
+        for workers in (0, 2):
+            results[(codec, "stream images", workers)] = rate(functools.partial(
+                open_stream, url, "all", fields=image_fields, batch_size=BATCH, num_workers=workers),
+                workers)
+        results[(codec, "stream images, 2 decode threads", 2)] = rate(functools.partial(
+            open_stream, url, "all", fields=image_fields, batch_size=BATCH, decode_threads=2), 2)
+        results[(codec, "floor images", 0)] = floor([data / "shards" / "images"],
+                                                    ("json", "pano.jpg", f"sat.{codec}"))
+        if codec == "jpg":
+            for workers in (0, 2):
+                results[(codec, "stream cached features", workers)] = rate(functools.partial(
+                    open_stream, url, "all", fields=("grd_dino", "sat_dino", "meta"), batch_size=BATCH,
+                    num_workers=workers), workers)
+            results[(codec, "floor cached features", 0)] = floor(
+                [data / "shards" / "images", data / "shards" / "dinov2"],
+                ("json", "grd_dino.npy", "sat_dino.npy"))
+            port = free_port()
+            server = subprocess.Popen([sys.executable, "-m", "http.server", "--bind", "127.0.0.1", str(port),
+                                       "--directory", str(data)], stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL)
+            time.sleep(1.0)
+            http = f"http://127.0.0.1:{port}/manifest.json"
+            for workers in (0, 2):
+                results[(codec, "stream images over HTTP", workers)] = rate(functools.partial(
+                    open_stream, http, "all", fields=image_fields, batch_size=BATCH,
+                    num_workers=workers), workers)
+            server.terminate()
+        if args.mds_python:
+            for workers in (0, 2):
+                os.sched_setaffinity(0, ALL_CORES[:1] if workers == 0 else ALL_CORES)
+                out = subprocess.run([args.mds_python, "bench/mds_reader.py",
+                                      str(data / "shards" / "images"), str(work / f"mds-{codec}"),
+                                      str(BATCH), str(workers)], capture_output=True, text=True, check=True)
+                os.sched_setaffinity(0, ALL_CORES)
+                value = float(out.stdout.strip().splitlines()[-1])
+                results[(codec, "MosaicML streaming (MDS)", workers)] = value
+    for workers in (0, 2):
+        results[("raw", "raw-file baseline", workers)] = rate(functools.partial(
+            raw_loader, str(world), batch_size=BATCH, num_workers=workers), workers, passes=1)
+    print(f"{'sat codec':<9} {'loader':<32} {'cores':>5} {'samples/s':>10}")
+    for (codec, name, workers), value in results.items():
+        print(f"{codec:<9} {name:<32} {max(workers, 1):>5} {value:10.1f}")
+
+
+if __name__ == "__main__":
+    main()

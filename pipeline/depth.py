@@ -1,0 +1,76 @@
+"""Depth map encodings as small specs: how stored values become metres along the ray.
+
+DReSS-D (REFERENCE.md §2): 8-bit JPEG, channel 0, metres = value * 0.2, 255 = no hit (sky);
+JPEG ringing makes values near 255 noisy, so values >= 250 are treated as invalid, and the map
+is read at its own resolution (nearest-neighbour: no interpolation across depth edges).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.records import BadInput
+
+
+@dataclass(frozen=True)
+class DepthSpec:
+    name: str
+    scale_m: float  # metres per stored unit
+    invalid_at_or_above: float | None  # stored values >= this are "no hit"
+    invalid_at_or_below: float | None  # stored values <= this are "no hit"
+    channel: int | None  # colour channel to read (None: single-channel file)
+    kind: str = "range"  # range: distance along the ray | planar: not supported
+
+
+PRESETS = {
+    "dressd": DepthSpec("dressd", 0.2, 250, None, 0),
+    "png16_mm": DepthSpec("png16_mm", 0.001, None, 0, None),
+    "npy_m": DepthSpec("npy_m", 1.0, None, 0, None),
+}
+
+
+def decode_depth(data: bytes, name: str, spec: DepthSpec, expected_hw: tuple[int, int]) -> np.ndarray:
+    """Range in metres (float32) with NaN where there is no hit; raises BadInput."""
+    from pipeline.imageio import check_complete
+
+    if spec.name == "npy_m":
+        import io
+
+        try:
+            raw = np.load(io.BytesIO(data), allow_pickle=False).astype(np.float32)
+        except ValueError as err:
+            raise BadInput("decode_error", f"{name}: not a .npy depth map ({err})") from None
+    else:
+        check_complete(data, name)
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise BadInput("decode_error", f"{name}: OpenCV could not decode the depth map")
+        if raw.ndim == 3:
+            raw = raw[..., spec.channel or 0]
+        raw = raw.astype(np.float32)
+    if raw.shape[:2] != tuple(expected_hw):
+        raise BadInput("bad_size", f"{name}: depth map is {raw.shape[1]} x {raw.shape[0]} px, expected "
+                                   f"{expected_hw[1]} x {expected_hw[0]} (1/4 of the panorama)")
+    invalid = ~np.isfinite(raw)
+    if spec.invalid_at_or_above is not None:
+        invalid |= raw >= spec.invalid_at_or_above
+    if spec.invalid_at_or_below is not None:
+        invalid |= raw <= spec.invalid_at_or_below
+    depth = np.where(invalid, np.nan, raw * spec.scale_m).astype(np.float32)
+    if not np.isfinite(depth).any():
+        raise BadInput("bad_depth", f"{name}: every depth value is invalid (no hit)")
+    return depth
+
+
+def encode_dressd(range_m: np.ndarray, quality: int = 95) -> bytes:
+    """Encode ranges the way DReSS-D does (for synthetic worlds): value = round(m / 0.2), 255 = none."""
+    spec = PRESETS["dressd"]
+    finite = np.isfinite(range_m)
+    units = np.round(np.where(finite, range_m, 0.0) / spec.scale_m)
+    values = np.where(finite & (units <= 254), units, 255).clip(0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", np.repeat(values[..., None], 3, axis=2),
+                           [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return buf.tobytes()

@@ -1,0 +1,24 @@
+"""What every source shares: protocol roles and the seeded validation fold."""
+
+from __future__ import annotations
+
+from pipeline.records import in_validation_fold
+
+
+def protocol_roles(key: str, city: str, same_area: str, in_cross_area: bool,
+                   cross_train_cities: tuple[str, ...], seed: int, val_fraction: float) -> dict:
+    """{protocol: role} for one panorama.
+
+    ``same_area`` is 'train', 'test' or '' (not listed); training panoramas of each protocol fall
+    into its validation fold by a seeded hash of the key.
+    """
+    roles = {"same_area": same_area, "cross_area": ""}
+    if same_area == "train" and in_validation_fold("same_area", seed, key, val_fraction):
+        roles["same_area"] = "val"
+    if in_cross_area:
+        if city in cross_train_cities:
+            val = in_validation_fold("cross_area", seed, key, val_fraction)
+            roles["cross_area"] = "val" if val else "train"
+        else:
+            roles["cross_area"] = "test"
+    return roles

@@ -1,0 +1,146 @@
+"""The DReSS-D layout (Slice-Loc; REFERENCE.md §2): split files -> samples.
+
+```
+<root>/<City>/panorama/<City>,<panoid>,<lat>,<lon>,<hei>,<year>.jpg
+<root>/<City>/depth/North/<same stem>.depthmap.jpg
+<root>/<City>/sat_img/<panoid>/satellite.jpg   and   tl_pos.txt ("tl_lon tl_lat\\nbr_lon br_lat")
+<root>/split_slice_loc/<City>/{same_area_balanced_train,same_area_balanced_test,pano_label_balanced}.txt
+```
+Split lines read ``<pano file> <o_rand> <x_rand> <y_rand>``. The satellite geometry (GSD from the
+corner box, camera pixel) is read by the shard task from ``tl_pos.txt``, not here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import fsspec
+
+from pipeline.records import QuarantineRow, Sample
+from pipeline.sources.common import protocol_roles
+from pipeline.sources.vigor import LayoutError, SourceIndex, _join
+
+CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
+CROSS_AREA_TRAIN = ("Tokyo", "Rio", "London")
+CROSS_AREA_TEST = ("Chicago", "Johannesburg", "Sydney")
+SPLIT_DIR = "split_slice_loc"
+SPLIT_FILES = {"train": "same_area_balanced_train", "test": "same_area_balanced_test",
+               "all": "pano_label_balanced"}
+
+
+def depth_name(pano_name: str) -> str:
+    return pano_name[: -len(".jpg")] + ".depthmap.jpg"
+
+
+def _parse(line: str, city: str):
+    fields = line.split()
+    if len(fields) != 4:
+        raise ValueError(f"expected 4 whitespace-separated fields, found {len(fields)}")
+    try:
+        rands = [float(v) for v in fields[1:]]
+    except ValueError:
+        raise ValueError(f"non-numeric value among {fields[1:]}") from None
+    parts = fields[0][: -len(".jpg")].split(",") if fields[0].endswith(".jpg") else []
+    if len(parts) != 6 or parts[0] != city:
+        raise ValueError(f"panorama name {fields[0]!r} is not '{city},<panoid>,<lat>,<lon>,<hei>,<year>.jpg'")
+    float(parts[2]), float(parts[3])
+    return fields[0], parts, rands
+
+
+def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
+                accept: set[str] | None = None) -> SourceIndex:
+    """Build the source index of a DReSS-D root (full or partial).
+
+    ``accept`` keeps only the listed keys (``<City>_<panoid>``) or panorama file names; the rest
+    are not inputs at all (the paper's manually checked CVFM pairs are such a list).
+    """
+    fs, base = fsspec.core.url_to_fs(root)
+    if not fs.isdir(_join(base, SPLIT_DIR)):
+        raise LayoutError(f"{root}: no DReSS-D split folder. Expected {SPLIT_DIR}/<City>/ holding "
+                          f"{', '.join(v + '.txt' for v in SPLIT_FILES.values())}, and <City>/panorama/, "
+                          "<City>/depth/North/, <City>/sat_img/<panoid>/ beside it")
+    samples, quarantine, inputs, accepted = [], [], 0, set()
+    present, missing, fingerprint = [], [], hashlib.sha256()
+    for city in CITIES:
+        split_folder = _join(base, SPLIT_DIR, city)
+        if not fs.isdir(split_folder) or not fs.isdir(_join(base, city, "panorama")):
+            missing.append(city)
+            continue
+        present.append(city)
+        panos = {p.rsplit("/", 1)[-1] for p in fs.ls(_join(base, city, "panorama"), detail=False)}
+        sat_dirs = {p.rsplit("/", 1)[-1] for p in fs.ls(_join(base, city, "sat_img"), detail=False)} \
+            if fs.isdir(_join(base, city, "sat_img")) else set()
+        entries: dict[str, dict] = {}
+        for role, name in SPLIT_FILES.items():
+            path = _join(split_folder, f"{name}.txt")
+            if not fs.isfile(path):
+                continue
+            with fs.open(path, "rb") as f:
+                text = f.read().decode("utf-8", errors="replace")
+            fingerprint.update(path.encode() + hashlib.sha256(text.encode()).digest())
+            seen = set()
+            for lineno, line in enumerate(text.splitlines(), 1):
+                if not line.strip():
+                    continue
+                where = f"{path}:{lineno}"
+                try:
+                    pano, parts, rands = _parse(line, city)
+                except ValueError as err:
+                    inputs += 1
+                    quarantine.append(QuarantineRow(f"{city}:{line.split()[0]}", where, "bad_label_line",
+                                                    f"{where}: {err}"))
+                    continue
+                panoid = parts[1]
+                key = f"{city}_{panoid}"
+                if accept is not None and key not in accept and pano not in accept:
+                    continue
+                accepted.update({key, pano})
+                if panoid in seen or (role != "all" and entries.get(panoid, {}).get("same_area")):
+                    inputs += 1
+                    quarantine.append(QuarantineRow(key, where, "duplicate_key",
+                                                    f"{where}: panorama {pano} is listed again"))
+                    continue
+                seen.add(panoid)
+                if panoid not in entries:
+                    inputs += 1
+                    entries[panoid] = {"pano": pano, "parts": parts, "rands": rands, "source": where}
+                if role == "all":
+                    entries[panoid]["cross_area"] = True
+                else:
+                    entries[panoid]["same_area"] = role
+        for panoid, e in entries.items():
+            key = f"{city}_{panoid}"
+            sat_dir = _join(base, city, "sat_img", panoid)
+            if e["pano"] not in panos:
+                quarantine.append(QuarantineRow(key, e["source"], "missing_file",
+                                                f"{_join(base, city, 'panorama', e['pano'])}: panorama "
+                                                "listed in the split is missing"))
+                continue
+            if panoid not in sat_dirs:
+                quarantine.append(QuarantineRow(key, e["source"], "missing_file",
+                                                f"{sat_dir}/satellite.jpg: satellite folder is missing"))
+                continue
+            roles = protocol_roles(key, city, e.get("same_area", ""), bool(e.get("cross_area")),
+                                   CROSS_AREA_TRAIN, split_seed, val_fraction)
+            samples.append(Sample(
+                key=key, city=city, pano_path=_join(base, city, "panorama", e["pano"]),
+                sat_path=f"{sat_dir}/satellite.jpg", pano_name=e["pano"], sat_name=f"sat_img/{panoid}",
+                lat=float(e["parts"][2]), lon=float(e["parts"][3]), cam_x_src=float("nan"),
+                cam_y_src=float("nan"), src_gsd=float("nan"), yaw=0.0, roles=roles, source=e["source"],
+                extra={"tl_pos": f"{sat_dir}/tl_pos.txt",
+                       "depth": _join(base, city, "depth", "North", depth_name(e["pano"])),
+                       "rands": e["rands"], "camera_height_m": float(e["parts"][4])}))
+    if not present:
+        raise LayoutError(f"{root}: none of the DReSS-D cities {', '.join(CITIES)} has a split folder "
+                          f"under {SPLIT_DIR}/ and images under <root>/<City>/panorama/")
+    missing_splits = []
+    if not set(CROSS_AREA_TRAIN) & set(present):
+        missing_splits += ["cross_area/train", "cross_area/val"]
+    if not set(CROSS_AREA_TEST) & set(present):
+        missing_splits.append("cross_area/test")
+    info = {"root": root, "label_folder": _join(base, SPLIT_DIR), "cities": present,
+            "missing_cities": missing, "missing_splits": missing_splits,
+            "split_fingerprint": fingerprint.hexdigest()}
+    if accept is not None:
+        info["accept_list_unmatched"] = sorted(accept - accepted)
+    return SourceIndex(samples, quarantine, inputs, info)

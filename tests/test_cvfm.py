@@ -1,0 +1,221 @@
+"""DReSS-D layout, CVFM correspondence fields against the true geometry, and the CVFM evaluator."""
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.codecs import decode_member
+from pipeline.shards import iter_samples
+from pipeline.stages.cvfm import decode_field, depth_grid
+from tests.conftest import run_source
+from viewbridge import geometry
+
+PIPELINE = str(Path(sys.executable).parent / "pipeline")
+CVFM_SMALL = ("shard_size=4", "pano.height=256", "pano.width=512", "sat.size=640")
+
+
+def _samples(out: Path):
+    for tar in sorted((out / "shards" / "images").rglob("*.tar")):
+        with open(tar, "rb") as f:
+            for key, members in iter_samples(f):
+                yield key, {ext: decode_member(ext, d) for ext, d in members.items()}
+
+
+@pytest.fixture(scope="module")
+def cvfm(dressd_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cvfm")
+    result = run_source("cvfm", dressd_world, out, *CVFM_SMALL)
+    return out, result
+
+
+def _true_range(boxes, cam, rays):
+    """Exact distance along unit ENU rays (N, 3) to the first box or the ground (independent code)."""
+    origin = np.array([cam["east"], cam["north"], cam["height"]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ground = np.where(rays[:, 2] < 0, -origin[2] / rays[:, 2], np.inf)
+        lo = np.stack([boxes[:, 0], boxes[:, 2], np.zeros(len(boxes))], 1)
+        hi = np.stack([boxes[:, 1], boxes[:, 3], boxes[:, 4]], 1)
+        t1 = (lo[None] - origin) / rays[:, None, :]
+        t2 = (hi[None] - origin) / rays[:, None, :]
+    t_in = np.nanmax(np.fmin(t1, t2), axis=2)
+    t_out = np.nanmin(np.fmax(t1, t2), axis=2)
+    hit = (t_in <= t_out) & (t_in > 0)
+    t_box = np.where(hit, t_in, np.inf).min(axis=1)
+    return np.minimum(t_ground, t_box)
+
+
+def test_dressd_prepare_reads_the_layout(dressd_world, tmp_path):
+    result = run_source("dressd", dressd_world, tmp_path, "shard_size=4", "pano.height=128",
+                        "pano.width=256", "sat.size=256", "sat.gsd=0.3")
+    assert result.counts["written"] == 12 and result.counts["quarantined"] == 0
+    truth = json.loads((dressd_world / "_synth" / "truth.json").read_text())
+    zooms = {c: v["zoom"] for c, v in truth["cities"].items()}
+    for _, s in _samples(tmp_path):
+        meta = s["json"]
+        # the tile is centred on the camera, so the camera sits at the crop centre
+        assert abs(meta["cam_x"] - 128) < 1 and abs(meta["cam_y"] - 128) < 1
+        assert meta["src_gsd"] == pytest.approx(geometry.mercator_gsd(meta["lat"], zooms[meta["city"]]),
+                                                rel=6e-3)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert {g.split("-")[0] for g in manifest["splits"]["cross_area/test"]} <= {"Chicago", "Johannesburg",
+                                                                                "Sydney"}
+    assert manifest["splits"]["cross_area/train"]
+
+
+def test_field_matches_the_true_ray_hits(cvfm, dressd_world):
+    out, result = cvfm
+    truth = json.loads((dressd_world / "_synth" / "truth.json").read_text())
+    cams = {p["panoid"]: p for p in truth["panoramas"]}
+    checked = 0
+    for key, s in _samples(out):
+        meta = s["json"]
+        cam = cams[meta["pano_name"].split(",")[1]]
+        boxes = np.load(dressd_world / "_synth" / f"{meta['city']}_scene.npz")["boxes"]
+        field, valid = decode_field(s["cvfm.npz"])
+        W, H = meta["pano_width"], meta["pano_height"]
+        gx, gy = depth_grid(*valid.shape, (W, H))
+        idx = np.flatnonzero(valid.ravel())
+        pick = np.random.default_rng(0).choice(idx, size=min(300, idx.size), replace=False)
+        rays = geometry.pano_pixel_to_ray(gx.ravel()[pick], gy.ravel()[pick], W, H)
+        t = _true_range(boxes, cam, rays)
+        hit = rays * t[:, None]
+        sx, sy = geometry.enu_to_sat_pixel(hit[:, 0], hit[:, 1], meta["cam_x"], meta["cam_y"], meta["gsd"])
+        err = np.hypot(field.reshape(-1, 2)[pick, 0] - sx, field.reshape(-1, 2)[pick, 1] - sy)
+        horizontal = np.hypot(rays[:, 0], rays[:, 1])
+        quantisation_px = 0.1 * horizontal / meta["gsd"]  # half a 0.2 m depth step, seen from above
+        within = err <= 0.5 + quantisation_px
+        assert within.mean() >= 0.9, f"{key}: {within.mean():.0%} of sampled pixels agree"
+        assert np.median(err) < 0.5 + 0.1 / meta["gsd"]
+        checked += 1
+    assert checked == result.counts["written"] >= 10
+
+
+def test_valid_area_cut_and_image_bounds_hold_exactly(cvfm):
+    out, _ = cvfm
+    for _, s in _samples(out):
+        meta = s["json"]
+        field, valid = decode_field(s["cvfm.npz"])
+        f = field[valid]
+        dist = np.hypot(f[:, 0] - meta["cam_x"], f[:, 1] - meta["cam_y"]) * meta["gsd"]
+        assert dist.max() <= 30.0 + 0.1 * meta["gsd"]  # stored to 0.1 px
+        assert f.min() >= 0 and f.max() < meta["sat_size"]
+        assert meta["valid_fraction"] == pytest.approx(valid.mean())
+        assert sum(meta["distance_hist"]) == int(valid.sum())
+
+
+def _predictions(out: Path, shift=(0.0, 0.0), outside=0, n=30):
+    rows = []
+    for key, s in _samples(out):
+        meta = s["json"]
+        field, valid = decode_field(s["cvfm.npz"])
+        gx, gy = depth_grid(*valid.shape, (meta["pano_width"], meta["pano_height"]))
+        ii, jj = np.nonzero(valid)
+        take = np.linspace(0, len(ii) - 1, n).astype(int)
+        for rank, k in enumerate(take):
+            i, j = ii[k], jj[k]
+            grd = (gx[i, j], gy[i, j])
+            if rank < outside:  # a ground point in the sky row: outside the valid area
+                grd = (gx[0, j], gy[0, j])
+            rows.append({"key": key, "rank": rank, "grd_x": grd[0], "grd_y": grd[1],
+                         "sat_x": field[i, j, 0] + shift[0], "sat_y": field[i, j, 1] + shift[1],
+                         "score": 1.0 - rank / n})
+    return pa.Table.from_pylist(rows)
+
+
+def _evaluate(cvfm_dir: Path, table, tmp_path, *extra):
+    preds = tmp_path / "preds.parquet"
+    pq.write_table(table, preds)
+    csv_path = tmp_path / "scores.csv"
+    run = subprocess.run([PIPELINE, "evaluate-matches", "--cvfm", str(cvfm_dir / "manifest.json"),
+                          "--matches", str(preds), "--out-csv", str(csv_path), *extra],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    return list(csv.DictReader(open(csv_path))), run.stdout
+
+
+def test_evaluator_perfect_shifted_and_outside_matches(cvfm, tmp_path):
+    out, _ = cvfm
+    rows, text = _evaluate(out, _predictions(out), tmp_path)
+    assert [float(rows[0][k]) for k in ("pct_5px", "pct_10px", "pct_15px", "valid")] == [100, 100, 100, 1]
+    assert "N_mch" in text and "<=15px" in text
+    rows, _ = _evaluate(out, _predictions(out, shift=(7.0, 0.0)), tmp_path)
+    assert [float(rows[0][k]) for k in ("pct_5px", "pct_10px", "pct_15px")] == [0, 100, 100]
+    rows, _ = _evaluate(out, _predictions(out, outside=6), tmp_path)
+    assert float(rows[0]["valid"]) == pytest.approx(24 / 30)
+    assert float(rows[0]["pct_15px"]) == pytest.approx(100 * 24 / 30)  # outside counts as incorrect
+    rows, _ = _evaluate(out, _predictions(out), tmp_path, "--topk-table")
+    assert [int(r["n_matches"]) for r in rows] == list(range(10, 101, 10))
+
+
+def test_dense_mode_scores_every_valid_pixel(cvfm, tmp_path):
+    out, _ = cvfm
+    fields = {}
+    for key, s in _samples(out):
+        field, valid = decode_field(s["cvfm.npz"])
+        fields[key] = np.where(valid[..., None], field + np.array([0.0, 12.0]), np.nan)
+    np.savez(tmp_path / "dense.npz", **fields)
+    run = subprocess.run([PIPELINE, "evaluate-matches", "--cvfm", str(out / "manifest.json"), "--dense",
+                          str(tmp_path / "dense.npz"), "--out-csv", str(tmp_path / "d.csv")],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    row = next(csv.DictReader(open(tmp_path / "d.csv")))
+    assert (float(row["pct_10px"]), float(row["pct_15px"]), float(row["valid"])) == (0, 100, 1)
+
+
+def test_cvfm_picture(cvfm, tmp_path):
+    out, _ = cvfm
+    pq.write_table(_predictions(out, shift=(9.0, 9.0)), tmp_path / "p.parquet")
+    png = tmp_path / "cvfm.png"
+    run = subprocess.run([PIPELINE, "inspect", str(out / "manifest.json"), "--out", str(png), "--matches",
+                          str(tmp_path / "p.parquet")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    image = cv2.imread(str(png))
+    assert image.shape[0] > 256 + 640
+
+
+def test_bad_inputs_are_quarantined(dressd_world, tmp_path):
+    root = tmp_path / "world"
+    shutil.copytree(dressd_world, root)
+    truth = json.loads((root / "_synth" / "truth.json").read_text())
+    cams = truth["panoramas"]
+    expect = {}
+    city_dir = root / cams[0]["city"]
+    (city_dir / "depth" / "North" / cams[0]["depth_file"]).unlink()
+    expect[f"{cams[0]['city']}_{cams[0]['panoid']}"] = "missing_file"
+    d = root / cams[1]["city"] / "depth" / "North" / cams[1]["depth_file"]
+    d.write_bytes(cv2.imencode(".jpg", np.zeros((100, 200, 3), np.uint8))[1].tobytes())
+    expect[f"{cams[1]['city']}_{cams[1]['panoid']}"] = "bad_size"
+    d = root / cams[2]["city"] / "depth" / "North" / cams[2]["depth_file"]
+    d.write_bytes(cv2.imencode(".jpg", np.full((256, 512, 3), 255, np.uint8))[1].tobytes())
+    expect[f"{cams[2]['city']}_{cams[2]['panoid']}"] = "bad_depth"
+    tl = root / cams[3]["city"] / "sat_img" / cams[3]["panoid"] / "tl_pos.txt"
+    a, b = tl.read_text().splitlines()
+    tl.write_text(f"{b}\n{a}\n")  # corners swapped: not a north-up box
+    expect[f"{cams[3]['city']}_{cams[3]['panoid']}"] = "bad_geo"
+    (root / cams[4]["city"] / "sat_img" / cams[4]["panoid"] / "tl_pos.txt").unlink()
+    expect[f"{cams[4]['city']}_{cams[4]['panoid']}"] = "missing_file"
+    result = run_source("cvfm", root, tmp_path / "out", *CVFM_SMALL)
+    rows = {r["key"]: r for r in pq.read_table(tmp_path / "out" / "quarantine.parquet").to_pylist()}
+    for key, reason in expect.items():
+        assert rows[key]["reason"] == reason, rows[key]
+    c = result.counts
+    assert c["input"] == c["written"] + c["quarantined"] == 12 and c["quarantined"] == len(expect)
+
+
+def test_accept_list_restricts_the_pairs(dressd_world, tmp_path):
+    truth = json.loads((dressd_world / "_synth" / "truth.json").read_text())
+    keep = {f"{p['city']}_{p['panoid']}" for p in truth["panoramas"][:5]}
+    result = run_source("cvfm", dressd_world, tmp_path, *CVFM_SMALL, accept=keep | {"Nowhere_x"})
+    assert result.counts["input"] == 5 and result.counts["written"] == 5
+    keys = {r["key"] for r in pq.read_table(tmp_path / "index.parquet").to_pylist()}
+    assert keys == keep
+    assert result.info["accept_list_unmatched"] == ["Nowhere_x"]
