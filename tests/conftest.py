@@ -17,6 +17,7 @@ from pipeline.jobs import prepare
 from pipeline.sources.vigor import read_vigor
 from pipeline.synth.vigor_layout import write_vigor_world
 
+
 @pytest.fixture(scope="session", autouse=True)
 def private_cache(tmp_path_factory):
     """Verification stamps and caches of the tests stay out of the user's home."""
