@@ -1,0 +1,134 @@
+"""BEV construction: the ground encoder with the Surface Model, and the satellite BEV."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from viewbridge import geometry
+from viewbridge.model.config import ModelConfig
+from viewbridge.model.deformable import DeformableAttention
+
+
+def voxel_references(cfg: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised panorama coordinates (N*N, M, 2) of every voxel, and the layer heights (M,).
+
+    Voxels are (east, north) BEV cell centres in the camera frame (forward = the panorama's centre
+    column) at M heights relative to the camera; x is the azimuth column, y the elevation row.
+    """
+    grid = geometry.bev_grid(cfg.bev_n, cfg.extent_m).reshape(-1, 2)
+    z = np.linspace(cfg.z_min, cfg.z_max, cfg.heights)
+    east = np.repeat(grid[:, :1], cfg.heights, 1)
+    north = np.repeat(grid[:, 1:], cfg.heights, 1)
+    up = np.broadcast_to(z, east.shape)
+    az = np.degrees(np.arctan2(east, north))
+    el = np.degrees(np.arctan2(up, np.hypot(east, north) + 1e-6))
+    x, y = geometry.angles_to_pano_pixel(az, el, 1.0, 1.0)
+    return torch.tensor(np.stack([x, y], -1), dtype=torch.float32), torch.tensor(z, dtype=torch.float32)
+
+
+class SurfaceModel(nn.Module):
+    """Fuses per-height features into one BEV feature and a surface height (paper Sec. 3.2).
+
+    accumulated: a per-voxel confidence distribution along the height axis is accumulated bottom
+    to top; layers are integrated until the cumulative value passes a learnable threshold (the
+    surface); features are fused weighted by confidence up to the surface. weighted: a soft sum
+    over all layers. max: the maximum-confidence layer (FG2's "Base: Max").
+    """
+
+    def __init__(self, d_model: int, mode: str, heights: torch.Tensor, temperature: float = 0.05):
+        super().__init__()
+        if mode not in ("accumulated", "weighted", "max"):
+            raise ValueError(f"surface mode {mode!r}: expected accumulated, weighted or max")
+        self.mode, self.temperature = mode, temperature
+        self.score = nn.Linear(d_model, 1)
+        self.threshold = nn.Parameter(torch.tensor(0.0))  # sigmoid(0) = 0.5
+        self.register_buffer("z", heights)
+
+    def forward(self, per_height: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, Q, M, d) -> fused (B, Q, d) and surface height in metres (B, Q)."""
+        p = self.score(per_height).squeeze(-1).softmax(-1)  # confidence distribution, bottom first
+        if self.mode == "weighted":
+            return (p[..., None] * per_height).sum(-2), (p * self.z).sum(-1)
+        if self.mode == "max":
+            hard = F.one_hot(p.argmax(-1), p.shape[-1]).to(p.dtype)
+            w = hard + p - p.detach()  # straight-through
+            return (w[..., None] * per_height).sum(-2), (hard * self.z).sum(-1)
+        before = torch.cumsum(p, -1) - p  # cumulative confidence below each layer
+        theta = torch.sigmoid(self.threshold)
+        below_surface = torch.sigmoid((theta - before) / self.temperature)  # 1 until the surface
+        w = p * below_surface
+        fused = (w[..., None] * per_height).sum(-2) / (w.sum(-1, keepdim=True) + 1e-6)
+        surface = below_surface - torch.cat([below_surface[..., 1:], torch.zeros_like(p[..., :1])], -1)
+        surface = surface / (surface.sum(-1, keepdim=True) + 1e-6)
+        return fused, (surface * self.z).sum(-1)
+
+
+class GroundLayer(nn.Module):
+    def __init__(self, cfg: ModelConfig, heights: torch.Tensor):
+        super().__init__()
+        d = cfg.d_model
+        self.self_attn = DeformableAttention(d, cfg.heads, 1, cfg.points, wrap_x=False)
+        self.cross_attn = DeformableAttention(d, cfg.heads, cfg.heights, cfg.points, wrap_x=True)
+        self.surface = SurfaceModel(d, cfg.surface, heights)
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.ffn = nn.Sequential(nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
+        self.n = cfg.bev_n
+
+    def forward(self, q, pos, bev_ref, voxel_ref, pano):
+        b = q.shape[0]
+        bev_map = (q + pos).view(b, self.n, self.n, -1)
+        q = self.norm1(q + self.self_attn(q + pos, bev_ref, bev_map)[:, :, 0])
+        fused, height = self.surface(self.cross_attn(q + pos, voxel_ref, pano))
+        q = self.norm2(q + fused)
+        return self.norm3(q + self.ffn(q)), height
+
+
+class GroundBEV(nn.Module):
+    """Voxel queries (registered parameters) over the camera, attending into panorama tokens."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        voxel_ref, heights = voxel_references(cfg)
+        self.register_buffer("voxel_ref", voxel_ref)
+        axis = (torch.arange(cfg.bev_n, dtype=torch.float32) + 0.5) / cfg.bev_n
+        yy, xx = torch.meshgrid(axis, axis, indexing="ij")
+        self.register_buffer("bev_ref", torch.stack([xx, yy], -1).view(-1, 1, 2))
+        self.queries = nn.Parameter(torch.randn(cfg.bev_n**2, cfg.d_model) * 0.02)
+        self.pos = nn.Parameter(torch.randn(cfg.bev_n**2, cfg.d_model) * 0.02)
+        self.input = nn.Linear(cfg.feature_dim, cfg.d_model)
+        self.layers = nn.ModuleList(GroundLayer(cfg, heights) for _ in range(cfg.layers))
+        self.head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
+                                  nn.Linear(cfg.d_model, cfg.desc_dim))
+
+    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """tokens (B, h, w, C) -> descriptors (B, N*N, c) and surface heights (B, N*N)."""
+        pano = self.input(tokens)
+        q = self.queries.expand(tokens.shape[0], -1, -1)
+        height = None
+        for layer in self.layers:
+            q, height = layer(q, self.pos, self.bev_ref, self.voxel_ref, pano)
+        return F.normalize(self.head(q), dim=-1), height
+
+
+class SatelliteBEV(nn.Module):
+    """Satellite tokens sampled at the BEV cell centres using the known GSD, then projected."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.register_buffer("grid_m", torch.tensor(geometry.bev_grid(cfg.bev_n, cfg.extent_m),
+                                                    dtype=torch.float32).view(-1, 2))
+        self.proj = nn.Sequential(nn.Linear(cfg.feature_dim, cfg.d_model), nn.GELU(),
+                                  nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
+                                  nn.Linear(cfg.d_model, cfg.desc_dim))
+
+    def forward(self, tokens: torch.Tensor, gsd: torch.Tensor, sat_size: torch.Tensor) -> torch.Tensor:
+        """tokens (B, h, w, C) of the whole crop -> descriptors (B, N*N, c)."""
+        extent = (gsd * sat_size)[:, None]  # metres covered by the crop
+        x = 0.5 + self.grid_m[None, :, 0] / extent
+        y = 0.5 - self.grid_m[None, :, 1] / extent
+        loc = torch.stack([x, y], -1)[:, :, None]  # (B, N*N, 1, 2)
+        sampled = F.grid_sample(tokens.permute(0, 3, 1, 2), loc * 2 - 1, align_corners=False)
+        return F.normalize(self.proj(sampled[..., 0].transpose(1, 2)), dim=-1)

@@ -1,0 +1,34 @@
+"""Model configuration with the paper's defaults (Sec. 4.2)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+
+
+@dataclass
+class ModelConfig:
+    bev_n: int = 41  # BEV grid points per side
+    extent_m: float = 71.0  # metres covered edge to edge, centred on the camera / crop centre
+    heights: int = 11  # M height layers
+    z_min: float = -10.0
+    z_max: float = 10.0
+    layers: int = 6  # ground BEV encoder layers
+    d_model: int = 128
+    heads: int = 8
+    points: int = 4  # deformable sampling points per reference
+    desc_dim: int = 128
+    tau: float = 0.1
+    surface: str = "accumulated"  # accumulated | weighted | max
+    refiner: bool = True
+    refiner_local: bool = True
+    refiner_global: bool = True
+    refiner_gate: bool = True
+    refiner_channels: int = 4
+    refiner_hidden: int = 256
+    matches: int = 1024  # correspondences fed to Procrustes
+    feature_dim: int = 1024  # channels of the cached backbone tokens (ViT-L: 1024)
+
+    def hash(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]

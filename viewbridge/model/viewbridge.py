@@ -1,0 +1,76 @@
+"""ViewBridge: BEV features of both views, similarity, SimRefiner, weighted Procrustes."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from viewbridge import geometry
+from viewbridge.model.bev import GroundBEV, SatelliteBEV
+from viewbridge.model.config import ModelConfig
+from viewbridge.model.pose import ransac, weighted_procrustes
+from viewbridge.model.simrefiner import SimRefiner
+
+
+class ViewBridge(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.ground = GroundBEV(cfg)
+        self.satellite = SatelliteBEV(cfg)
+        self.refiner = SimRefiner(cfg)
+        grid = torch.tensor(geometry.bev_grid(cfg.bev_n, cfg.extent_m), dtype=torch.float32).view(-1, 2)
+        self.register_buffer("grid_m", grid)  # (east, north) of every BEV cell, both views
+
+    def forward(self, grd_tokens, sat_tokens, gsd, sat_size, sample_matches: bool = False,
+                use_ransac: bool = False, generator: torch.Generator | None = None) -> dict:
+        grd, height = self.ground(grd_tokens.float())
+        sat = self.satellite(sat_tokens.float(), gsd.float(), sat_size.float())
+        s_orig = torch.einsum("bic,bjc->bij", grd, sat) / self.cfg.tau
+        probs = self.refiner(s_orig)
+        b, n2, _ = probs.shape
+        flat = probs.reshape(b, -1)
+        k = min(self.cfg.matches, flat.shape[1])
+        if sample_matches:
+            idx = torch.multinomial(flat.detach() + 1e-12, k, replacement=True, generator=generator)
+        else:
+            idx = flat.detach().topk(k, dim=1).indices
+        weights = torch.gather(flat, 1, idx)
+        gi, si = idx // n2, idx % n2
+        q, p = self.grid_m[gi], self.grid_m[si]  # ground frame (camera) and satellite frame points
+        if use_ransac:
+            r, t = ransac(p.detach(), q.detach(), weights.detach(), generator=generator)
+        else:
+            r, t = weighted_procrustes(p, q, weights)
+        return {"s_orig": s_orig, "probs": probs, "R": r, "t": t, "grd_height": height,
+                "match_grd": gi, "match_sat": si, "match_weight": weights}
+
+
+def predicted_camera(r: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera position in the satellite metric frame and yaw (deg) from (R, t): c = -R^T t."""
+    cam = -torch.einsum("bji,bj->bi", r, t)
+    yaw = torch.rad2deg(torch.atan2(r[:, 1, 0], r[:, 0, 0]))
+    return cam, yaw
+
+
+def pixel_matches(out: dict, cfg: ModelConfig, meta: dict, index: int, n: int):
+    """Top-n BEV matches of one sample as (grd_xy, sat_xy, score) in stored image pixels.
+
+    The ground cell's point is lifted to its predicted surface height and projected into the
+    stored panorama; the satellite cell maps through the crop's GSD.
+    """
+    probs = out["probs"][index].detach()
+    n2 = probs.shape[0]
+    top = probs.reshape(-1).topk(n)
+    gi, si = (top.indices // n2).cpu().numpy(), (top.indices % n2).cpu().numpy()
+    grid = geometry.bev_grid(cfg.bev_n, cfg.extent_m).reshape(-1, 2)
+    height = out["grd_height"][index].detach().cpu().numpy()
+    east, north, up = grid[gi, 0], grid[gi, 1], height[gi]
+    az = np.degrees(np.arctan2(east, north))
+    el = np.degrees(np.arctan2(up, np.hypot(east, north)))
+    # azimuth in the camera frame is relative to the panorama's own centre column
+    gx, gy = geometry.angles_to_pano_pixel(az, el, meta["pano_width"], meta["pano_height"])
+    size = meta["sat_size"]
+    sx, sy = geometry.enu_to_sat_pixel(grid[si, 0], grid[si, 1], size / 2, size / 2, meta["gsd"])
+    return np.stack([gx, gy], 1), np.stack([sx, sy], 1), top.values.cpu().numpy()
