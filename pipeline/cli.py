@@ -239,3 +239,67 @@ def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -
     if out_csv:
         write_csv(out_csv, scores)
         click.echo(f"csv: {out_csv}")
+
+
+@main.command("train")
+@click.option("--manifest", required=True, help="Prepared dataset with cached DINOv2 features.")
+@click.option("--split", default="same_area/train", show_default=True)
+@click.option("--config", "config_path", default=None, help="Training YAML (default configs/train/vigor.yaml).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="e.g. --set train.epochs=5")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder (resumes from last.pt).")
+def train_cmd(manifest, split, config_path, overrides, out) -> None:
+    """Train ViewBridge from streamed shards (DDP under torchrun; exact resume from OUT/last.pt)."""
+    from pipeline.config import ConfigError
+    from pipeline.stream import StreamError
+    from pipeline.training import run_train, train_config
+    from viewbridge.train import CheckpointError
+
+    try:
+        cfg = train_config(config_path, overrides)
+        metrics = run_train(manifest, split, cfg, out, log=click.echo)
+    except (ConfigError, StreamError, CheckpointError) as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(f"train: done -> {out}/last.pt, log {out}/train_log.csv, plot {out}/loss.png {metrics}")
+
+
+@main.command("evaluate")
+@click.option("--manifest", required=True)
+@click.option("--split", default="same_area/test", show_default=True, multiple=True)
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--orientation", default=("known",), multiple=True, show_default=True,
+              help="known | unknown | 20 | 30 (repeatable)")
+@click.option("--ransac", is_flag=True, help="Also evaluate with RANSAC (100 x 256 pairs, 2.5 m).")
+@click.option("--config", "config_path", default=None)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
+@click.option("--out-csv", default=None, help="split,orientation,ransac,n,loc_mean_m,loc_median_m,...")
+@click.option("--out", "out_dir", default=None, help="Folder for per-sample results and a picture.")
+def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, overrides, out_csv,
+                 out_dir) -> None:
+    """Localization errors (metres, degrees), mean and median, in the layout of the paper's tables."""
+    import csv
+
+    from pipeline.config import ConfigError
+    from pipeline.stream import StreamError
+    from pipeline.training import format_results, plot_samples, run_evaluate, train_config
+
+    try:
+        cfg = train_config(config_path, overrides)
+        rows = []
+        for sp in split:
+            for ori in orientation:
+                for use_ransac in ((False, True) if ransac else (False,)):
+                    summary, records = run_evaluate(manifest, sp, checkpoint, ori, use_ransac, cfg, out_dir)
+                    rows.append(summary)
+                    if out_dir and not rows[:-1]:
+                        plot_samples(records, manifest, f"{out_dir}/samples.png")
+    except (ConfigError, StreamError, KeyError) as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(format_results(rows))
+    if out_csv:
+        cols = ["split", "orientation", "ransac", "n", "loc_mean_m", "loc_median_m", "ori_mean_deg",
+                "ori_median_deg"]
+        with open(out_csv, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+        click.echo(f"csv: {out_csv}")

@@ -119,9 +119,12 @@ def make_tiny_models(out: str | Path, seed: int = 0) -> dict[str, Path]:
                  patch_size=14, image_size=98)
     paths = {"dinov2": out / "dinov2", "dinov2_registers": out / "dinov2-registers",
              "depth-anything": out / "depth-anything-v2"}
-    Dinov2Model(Dinov2Config(**small)).save_pretrained(paths["dinov2"])
-    Dinov2WithRegistersModel(Dinov2WithRegistersConfig(**small, num_register_tokens=4)).save_pretrained(
-        paths["dinov2_registers"])
+    for model, key in ((Dinov2Model(Dinov2Config(**small)), "dinov2"),
+                       (Dinov2WithRegistersModel(Dinov2WithRegistersConfig(**small, num_register_tokens=4)),
+                        "dinov2_registers")):
+        with torch.no_grad():  # like trained DINOv2, tokens should say what the patch shows, not where
+            model.embeddings.position_embeddings.mul_(0.05)
+        model.save_pretrained(paths[key])
     backbone = Dinov2Config(hidden_size=32, num_hidden_layers=8, num_attention_heads=2,
                             intermediate_size=64, patch_size=14, image_size=98,
                             out_features=[f"stage{i}" for i in v2_out_indices(8)],

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from viewbridge import geometry
-from viewbridge.model.pose import ransac, rotation_matrix, weighted_procrustes
+from viewbridge.model.pose import ransac, rotation_matrix, weighted_procrustes, weighted_translation
 
 
 def _problem(yaw_deg, camera, n=200, seed=0):
@@ -60,3 +60,16 @@ def test_ransac_recovers_the_transform_with_half_outliers():
         r_hat, t_hat = ransac(p, q, w, iterations=100, sample=sample, threshold=2.5, generator=g)
         torch.testing.assert_close(r_hat[0], r, atol=1e-6, rtol=0)
         torch.testing.assert_close(t_hat[0], t, atol=1e-6, rtol=0)
+
+
+def test_known_orientation_solves_translation_only():
+    p, q, r, t = _problem(40.0, (6.0, 1.5))
+    w = torch.ones(1, p.shape[1], dtype=torch.float64)
+    r_hat, t_hat = weighted_translation(p, q, w, r[None])
+    torch.testing.assert_close(t_hat[0], t, atol=1e-9, rtol=0)
+    g = torch.Generator().manual_seed(0)
+    q_noisy = q.clone()
+    q_noisy[0, :100] = torch.rand(100, 2, generator=g, dtype=torch.float64) * 80 - 40  # half outliers
+    r_hat, t_hat = ransac(p, q_noisy, w, sample=8, generator=g, r_known=r[None])
+    torch.testing.assert_close(r_hat[0], r, atol=0, rtol=0)
+    torch.testing.assert_close(t_hat[0], t, atol=1e-9, rtol=0)

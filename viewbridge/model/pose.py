@@ -35,15 +35,29 @@ def weighted_procrustes(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, eps: 
     return r, t
 
 
+def weighted_translation(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, r: torch.Tensor, eps: float = 1e-9):
+    """(R, t) with R given (known orientation): t = weighted mean of q - R p."""
+    wn = w.clamp_min(0) / (w.clamp_min(0).sum(-1, keepdim=True) + eps)
+    t = (wn[..., None] * (q - torch.einsum("bij,bkj->bki", r, p))).sum(-2)
+    return r, t
+
+
 @torch.no_grad()
 def ransac(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, iterations: int = 100, sample: int = 256,
-           threshold: float = 2.5, generator: torch.Generator | None = None, refine: int = 10):
+           threshold: float = 2.5, generator: torch.Generator | None = None, refine: int = 10,
+           r_known: torch.Tensor | None = None):
     """RANSAC over weighted Procrustes hypotheses (paper suppl. D: 100 x 256 pairs, 2.5 m).
 
     Each hypothesis fits ``sample`` pairs drawn by weight; the score is the summed weight of the
     inliers; the best hypothesis is refitted on its inliers until the inlier set stops changing
-    (local optimisation, at most ``refine`` rounds).
+    (local optimisation, at most ``refine`` rounds). With ``r_known`` only translations are fitted.
     """
+
+    def fit(pp, qq, ww, rr=None):
+        if r_known is None:
+            return weighted_procrustes(pp, qq, ww)
+        return weighted_translation(pp, qq, ww, r_known if rr is None else rr)
+
     b, k, _ = p.shape
     probs = w.clamp_min(1e-12)
     idx = torch.multinomial(probs.repeat_interleave(iterations, 0), min(sample, k), replacement=True,
@@ -52,7 +66,8 @@ def ransac(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, iterations: int = 
                                     idx.view(b, iterations, -1, *([1] * (x.dim() - 2))).expand(
                                         -1, -1, -1, *x.shape[2:]))
     ps, qs, ws = gather(p), gather(q), gather(w)
-    r, t = weighted_procrustes(ps.flatten(0, 1), qs.flatten(0, 1), ws.flatten(0, 1))
+    r_rep = None if r_known is None else r_known.repeat_interleave(iterations, 0)
+    r, t = fit(ps.flatten(0, 1), qs.flatten(0, 1), ws.flatten(0, 1), r_rep)
     r, t = r.view(b, iterations, 2, 2), t.view(b, iterations, 2)
     residual = (torch.einsum("bhij,bkj->bhki", r, p) + t[:, :, None] - q[:, None]).norm(dim=-1)
     inliers = residual < threshold
@@ -60,9 +75,9 @@ def ransac(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, iterations: int = 
     best = score.argmax(-1)
     mask = inliers[torch.arange(b), best]
     for _ in range(refine):
-        r_best, t_best = weighted_procrustes(p, q, w * mask)
+        r_best, t_best = fit(p, q, w * mask)
         new = (torch.einsum("bij,bkj->bki", r_best, p) + t_best[:, None] - q).norm(dim=-1) < threshold
         if torch.equal(new, mask):
             break
         mask = new
-    return weighted_procrustes(p, q, w * mask)
+    return fit(p, q, w * mask)

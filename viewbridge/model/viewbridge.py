@@ -9,7 +9,7 @@ from torch import nn
 from viewbridge import geometry
 from viewbridge.model.bev import GroundBEV, SatelliteBEV
 from viewbridge.model.config import ModelConfig
-from viewbridge.model.pose import ransac, weighted_procrustes
+from viewbridge.model.pose import ransac, rotation_matrix, weighted_procrustes, weighted_translation
 from viewbridge.model.simrefiner import SimRefiner
 
 
@@ -24,7 +24,9 @@ class ViewBridge(nn.Module):
         self.register_buffer("grid_m", grid)  # (east, north) of every BEV cell, both views
 
     def forward(self, grd_tokens, sat_tokens, gsd, sat_size, sample_matches: bool = False,
-                use_ransac: bool = False, generator: torch.Generator | None = None) -> dict:
+                use_ransac: bool = False, generator: torch.Generator | None = None,
+                known_yaw: torch.Tensor | None = None) -> dict:
+        """``known_yaw`` (B,) degrees: the heading is given (known orientation), only t is solved."""
         grd, height = self.ground(grd_tokens.float())
         sat = self.satellite(sat_tokens.float(), gsd.float(), sat_size.float())
         s_orig = torch.einsum("bic,bjc->bij", grd, sat) / self.cfg.tau
@@ -39,8 +41,11 @@ class ViewBridge(nn.Module):
         weights = torch.gather(flat, 1, idx)
         gi, si = idx // n2, idx % n2
         q, p = self.grid_m[gi], self.grid_m[si]  # ground frame (camera) and satellite frame points
+        r_known = None if known_yaw is None else rotation_matrix(torch.deg2rad(known_yaw.float()))
         if use_ransac:
-            r, t = ransac(p.detach(), q.detach(), weights.detach(), generator=generator)
+            r, t = ransac(p.detach(), q.detach(), weights.detach(), generator=generator, r_known=r_known)
+        elif r_known is not None:
+            r, t = weighted_translation(p, q, weights, r_known)
         else:
             r, t = weighted_procrustes(p, q, weights)
         return {"s_orig": s_orig, "probs": probs, "R": r, "t": t, "grd_height": height,

@@ -1,0 +1,21 @@
+# A small configuration that trains in minutes on a CPU (tests, demos).
+extends: train/vigor
+model:
+  bev_n: 15
+  layers: 2
+  d_model: 32
+  heads: 2
+  points: 2
+  desc_dim: 32
+  refiner_channels: 2
+  refiner_hidden: 64
+  matches: 256
+train:
+  epochs: 30
+  lr: 1.0e-3
+  match_samples: 256
+  vce_weight: 0.1          # small data, few steps: let matching lead (VCE's metre-scale gradients dominate early)
+  checkpoint_every: 0
+stream:
+  batch_size: 8
+  num_workers: 0

@@ -1,0 +1,44 @@
+# `pipeline train` defaults: the paper's configuration (Sec. 4.2). Override with --set.
+model:
+  bev_n: 41
+  extent_m: 71.0
+  heights: 11
+  z_min: -10.0
+  z_max: 10.0
+  layers: 6
+  d_model: 128
+  heads: 8
+  points: 4
+  desc_dim: 128
+  tau: 0.1
+  surface: accumulated     # accumulated | weighted | max (supplementary "detailed ablation")
+  refiner: true
+  refiner_local: true
+  refiner_global: true
+  refiner_gate: true
+  refiner_channels: 4
+  refiner_hidden: 256
+  matches: 1024
+  feature_dim: auto        # channels of the cached DINOv2 tokens, read from the data
+train:
+  epochs: 100
+  lr: 1.0e-4
+  weight_decay: 1.0e-2
+  seed: 0
+  vce_points: 100
+  vce_extent_m: 5.0
+  match_samples: 1024
+  height_k: 100.0
+  use_height_loss: true
+  vce_weight: 1.0          # the paper: L = L_VCE + L_M + L_height
+  match_weight: 1.0
+  height_weight: 1.0
+  max_steps: null
+  checkpoint_every: 500
+stream:
+  batch_size: 48           # the paper's batch (over all GPUs)
+  num_workers: 4
+  decode_threads: 1
+  orientation: known       # known | unknown | 20 | 30
+  shuffle_buffer: 256
+  val_split: auto          # <protocol>/val for a <protocol>/train split

@@ -1,0 +1,118 @@
+"""`pipeline train` and `pipeline evaluate`: the viewbridge trainer and evaluators on streams."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from pipeline.config import load_config
+from pipeline.stream import StreamError, open_stream
+from viewbridge.evaluate import evaluate_loader, summarize
+from viewbridge.model.config import ModelConfig
+from viewbridge.train import TrainConfig, load_model, train
+
+FIELDS = ("grd_dino", "sat_dino", "height", "meta")
+
+
+def train_config(path: str, overrides: tuple[str, ...]) -> dict:
+    return load_config("train/vigor", path, overrides)
+
+
+def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, orientation=None):
+    s = cfg["stream"]
+    return open_stream(manifest, split, fields=fields, batch_size=s["batch_size"], shuffle=shuffle,
+                       seed=cfg["train"]["seed"], num_workers=s["num_workers"],
+                       orientation=str(orientation or s["orientation"]), shuffle_buffer=s["shuffle_buffer"],
+                       decode_threads=s["decode_threads"])
+
+
+def check_inputs(manifest: dict, split: str, fields=FIELDS) -> tuple[str, ...]:
+    """The fields to stream; clear errors before any work when the dataset lacks what is needed."""
+    if split not in manifest["splits"]:
+        raise StreamError(f"no split {split!r}; available: {', '.join(sorted(manifest['splits']))}")
+    missing = [f for f in ("grd_dino.npy", "sat_dino.npy") if f not in manifest["fields"]]
+    if missing:
+        raise StreamError(f"the dataset has no cached DINOv2 features ({', '.join(missing)}); run "
+                          "`pipeline prepare ... --stages dinov2 --dinov2 PATH` first")
+    return tuple(f for f in fields if f != "height" or "height.npy" in manifest["fields"])
+
+
+def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> dict:
+    from pipeline.manifest import load_manifest
+
+    fields = check_inputs(load_manifest(manifest_url), split)
+    loader = _stream(manifest_url, split, cfg, shuffle=True, fields=fields)
+    model_cfg = dict(cfg["model"])
+    if model_cfg["feature_dim"] == "auto":
+        first = next(iter(_stream(manifest_url, split, cfg, shuffle=False, fields=("grd_dino", "meta"))))
+        model_cfg["feature_dim"] = int(first["grd_dino"].shape[-1])
+    tc = TrainConfig(**cfg["train"], model=ModelConfig(**model_cfg),
+                     known_orientation=cfg["stream"]["orientation"] == "known")
+    val_split = cfg["stream"]["val_split"]
+    if val_split == "auto":
+        val_split = split.replace("/train", "/val")
+    val = _stream(manifest_url, val_split, cfg, shuffle=False, fields=fields) if val_split != split else None
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / "config.json").write_text(json.dumps({"manifest": manifest_url, "split": split, **cfg},
+                                                      indent=1))
+    return train(tc, loader, out, val, log=log)
+
+
+def run_evaluate(manifest_url: str, split: str, checkpoint: str, orientation: str, ransac: bool,
+                 cfg: dict, out_dir: str | None) -> tuple[dict, list[dict]]:
+    from pipeline.manifest import load_manifest
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    model, _ = load_model(checkpoint, device)
+    fields = check_inputs(load_manifest(manifest_url), split, ("grd_dino", "sat_dino", "meta"))
+    loader = _stream(manifest_url, split, cfg, shuffle=False, fields=fields, orientation=orientation)
+    records = evaluate_loader(model, loader, device, use_ransac=ransac, known_orientation=orientation == "known")
+    summary = {"split": split, "orientation": orientation, "ransac": ransac, **summarize(records)}
+    if out_dir:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        name = f"{split.replace('/', '_')}_{orientation}{'_ransac' if ransac else ''}"
+        pq.write_table(pa.Table.from_pylist(records), Path(out_dir) / f"{name}.parquet")
+    return summary, records
+
+
+def format_results(rows: list[dict]) -> str:
+    """The layout of the paper's Tab. 1-2: localization (m) and orientation (deg), mean / median."""
+    lines = [f"{'split':<18} {'orient.':<8} {'RANSAC':<6} {'n':>5} | {'loc mean':>8} {'median':>7} | "
+             f"{'ori mean':>8} {'median':>7} | {'centre':>6}"]
+    for r in rows:
+        known = r["orientation"] == "known"
+        ori = ("       -", "      -") if known else (f"{r['ori_mean_deg']:8.2f}", f"{r['ori_median_deg']:7.2f}")
+        lines.append(f"{r['split']:<18} {r['orientation']:<8} {'yes' if r['ransac'] else 'no':<6} {r['n']:>5} | "
+                     f"{r['loc_mean_m']:8.2f} {r['loc_median_m']:7.2f} | {ori[0]} {ori[1]} | "
+                     f"{r['centre_mean_m']:6.2f}")
+    lines.append("centre: mean error of predicting the crop centre (a reference, not a method)")
+    return "\n".join(lines)
+
+
+def plot_samples(records: list[dict], manifest_url: str, png: str, count: int = 4) -> None:
+    """Satellite crops with the true (green) and predicted (red) camera and heading."""
+    import cv2
+
+    from pipeline.inspect_sample import read_sample
+
+    tiles = []
+    for r in records[:count]:
+        _, sample = read_sample(manifest_url, r["key"])
+        meta = sample["json"]
+        sat = next(v for k, v in sample.items() if k.startswith("sat.")).copy()
+        size, gsd = meta["sat_size"], meta["gsd"]
+        for (e, n, yaw), colour in (((r["true_east"], r["true_north"], r["true_yaw"]), (0, 200, 0)),
+                                    ((r["pred_east"], r["pred_north"], r["pred_yaw"]), (0, 0, 255))):
+            x, y = int(size / 2 + e / gsd), int(size / 2 - n / gsd)
+            tip = (int(x + 25 * np.sin(np.radians(yaw))), int(y - 25 * np.cos(np.radians(yaw))))
+            cv2.circle(sat, (x, y), 5, colour, -1)
+            cv2.arrowedLine(sat, (x, y), tip, colour, 2, tipLength=0.3)
+        cv2.putText(sat, f"{r['loc_err_m']:.1f} m", (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
+        tiles.append(sat)
+    if tiles:
+        cv2.imwrite(png, np.concatenate(tiles, axis=1))

@@ -1,0 +1,119 @@
+"""Losses are minimal at the ground truth and grow away from it; one pose convention throughout."""
+
+import numpy as np
+import pytest
+import torch
+
+from viewbridge import geometry
+from viewbridge.losses import cell_index, height_loss, matching_loss, vce_loss
+from viewbridge.model.bev import SurfaceModel, voxel_references
+from viewbridge.model.config import ModelConfig
+from viewbridge.model.deformable import sample_points
+from viewbridge.model.viewbridge import ViewBridge, pixel_matches, predicted_camera
+
+TINY = ModelConfig(bev_n=9, layers=1, d_model=16, heads=2, points=2, desc_dim=16, refiner_channels=2,
+                   refiner_hidden=16, matches=64, feature_dim=8)
+
+
+def _pose(yaw, cam):
+    r, t = geometry.pose_from_camera(np.array(cam, dtype=float), yaw)
+    return torch.tensor(r, dtype=torch.float32)[None], torch.tensor(t, dtype=torch.float32)[None]
+
+
+def test_vce_zero_at_truth_and_grows():
+    r, t = _pose(30.0, (3.0, -4.0))
+    g = torch.Generator().manual_seed(0)
+    assert float(vce_loss(r, t, r, t, generator=g)) == pytest.approx(0.0, abs=1e-6)
+    errors = [float(vce_loss(*_pose(30.0, (3.0 + d, -4.0)), r, t, generator=g)) for d in (0.5, 1, 2, 4)]
+    assert errors == sorted(errors) and errors[0] > 0
+    rotated = [float(vce_loss(*_pose(30.0 + a, (3.0, -4.0)), r, t, generator=g)) for a in (1, 5, 20)]
+    assert rotated == sorted(rotated) and rotated[0] > 0
+
+
+def _perfect_similarity(cfg, r, t, sharp=50.0):
+    grid = torch.tensor(geometry.bev_grid(cfg.bev_n, cfg.extent_m), dtype=torch.float32).view(-1, 2)
+    p = torch.einsum("ji,kj->ki", r[0], grid - t[0])  # the satellite point of every ground cell
+    j, inside = cell_index(p, cfg.bev_n, cfg.extent_m)
+    s = torch.zeros(1, grid.shape[0], grid.shape[0])
+    rows = torch.arange(grid.shape[0])[inside]
+    s[0, rows, j[inside]] = sharp
+    return s, grid
+
+
+@pytest.mark.parametrize("yaw", [0.0, 90.0, 180.0, -90.0])  # yaws that map grid cells onto grid cells
+def test_matching_loss_is_minimal_for_the_true_correspondences(yaw):
+    spacing = TINY.extent_m / (TINY.bev_n - 1)
+    r, t = _pose(yaw, (2 * spacing, -spacing))  # on the grid: correspondences are exact cells
+    s, grid = _perfect_similarity(TINY, r, t)
+    g = torch.Generator().manual_seed(0)
+    good, _ = matching_loss(s, grid, r, t, TINY.bev_n, TINY.extent_m, 256, g)
+    shifted, _ = matching_loss(s, grid, *_pose(yaw, (3 * spacing, -spacing)), TINY.bev_n, TINY.extent_m, 256, g)
+    assert float(good) < 0.05 < float(shifted)
+
+
+def test_height_loss_zero_when_heights_agree():
+    r, t = _pose(0.0, (0.0, 0.0))
+    s, grid = _perfect_similarity(TINY, r, t)
+    g = torch.Generator().manual_seed(0)
+    _, pairs = matching_loss(s, grid, r, t, TINY.bev_n, TINY.extent_m, 64, g)
+    flat = torch.full((1, 32, 32), -3.0)
+    grd = torch.full((1, grid.shape[0]), -3.0)
+    gsd, size = torch.tensor([0.3]), torch.tensor([256])
+    assert float(height_loss(grd, flat, pairs, gsd, size)) == pytest.approx(0.0, abs=1e-6)
+    assert float(height_loss(grd + 5, flat, pairs, gsd, size)) == pytest.approx(5 / 100, rel=1e-4)
+
+
+def test_voxels_project_where_geometry_says():
+    refs, z = voxel_references(TINY)
+    grid = geometry.bev_grid(TINY.bev_n, TINY.extent_m).reshape(-1, 2)
+    k = int(np.argmax((grid[:, 0] == 0) & (grid[:, 1] > 0)))  # a cell due north of the camera
+    assert float(refs[k, 0, 0]) == pytest.approx(0.5)  # north: the centre column
+    below, above = refs[k, 0, 1], refs[k, -1, 1]  # z = -10 projects below the horizon
+    assert below > 0.5 > above
+    k_east = int(np.argmax((grid[:, 1] == 0) & (grid[:, 0] > 0)))
+    assert float(refs[k_east, 0, 0]) == pytest.approx(0.75)
+
+
+def test_panorama_sampling_wraps_around_the_seam():
+    value = torch.arange(8, dtype=torch.float32).view(1, 1, 1, 8)
+    left = sample_points(value, torch.tensor([[[[0.0, 0.5]]]]), wrap_x=True)
+    assert float(left) == pytest.approx((0 + 7) / 2)  # halfway between the last and first column
+    assert float(sample_points(value, torch.tensor([[[[1.0 + 1 / 16, 0.5]]]]), wrap_x=True)) == 0.0
+
+
+@pytest.mark.parametrize("mode", ["accumulated", "weighted", "max"])
+def test_surface_model_modes(mode):
+    z = torch.linspace(-10, 10, 11)
+    model = SurfaceModel(4, mode, z)
+    feats = torch.randn(2, 5, 11, 4, requires_grad=True)
+    fused, height = model(feats)
+    assert fused.shape == (2, 5, 4) and height.shape == (2, 5)
+    assert float(height.detach().min()) >= -10 and float(height.detach().max()) <= 10
+    fused.sum().backward()
+    assert feats.grad is not None and torch.isfinite(feats.grad).all()
+
+
+def test_model_runs_and_pose_convention_matches_labels():
+    torch.manual_seed(0)
+    model = ViewBridge(TINY)
+    grd, sat = torch.randn(2, 6, 12, 8), torch.randn(2, 7, 7, 8)
+    out = model(grd, sat, torch.tensor([0.3, 0.3]), torch.tensor([256, 256]))
+    assert out["probs"].shape == (2, 81, 81) and out["R"].shape == (2, 2, 2)
+    assert float(out["probs"].sum(-1).max()) <= 1 + 1e-5  # dual softmax with dustbins
+    r, t = _pose(-70.0, (5.0, 2.0))
+    cam, yaw = predicted_camera(r, t)
+    np.testing.assert_allclose(cam[0].numpy(), [5.0, 2.0], atol=1e-5)
+    assert float(yaw) == pytest.approx(-70.0, abs=1e-4)
+    meta = {"pano_width": 512, "pano_height": 256, "sat_size": 256, "gsd": 0.3}
+    gxy, sxy, score = pixel_matches(out, TINY, meta, 0, 10)
+    assert gxy.shape == (10, 2) and sxy.shape == (10, 2) and np.all(np.diff(score) <= 0)
+    assert np.all((gxy[:, 0] >= 0) & (gxy[:, 0] < 512)) and np.all((sxy >= 0) & (sxy <= 256))
+
+
+@pytest.mark.parametrize("flags", [dict(refiner=False), dict(refiner_local=False), dict(refiner_global=False),
+                                   dict(refiner_gate=False), dict(surface="max")])
+def test_ablation_switches_build_and_run(flags):
+    cfg = ModelConfig(**{**TINY.__dict__, **flags})
+    out = ViewBridge(cfg)(torch.randn(1, 6, 12, 8), torch.randn(1, 7, 7, 8), torch.tensor([0.3]),
+                          torch.tensor([256]))
+    assert torch.isfinite(out["t"]).all()

@@ -1,0 +1,86 @@
+"""Training from the real stream: exact resume, clear errors, the CLI's outputs."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from pipeline.stream import StreamError
+from pipeline.training import run_train, train_config
+from tests.conftest import model_config, run_prepare
+from viewbridge.train import CheckpointError
+
+PIPELINE = str(Path(sys.executable).parent / "pipeline")
+TINY = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.yaml")
+
+
+@pytest.fixture(scope="module")
+def featured(vigor_world, tiny_models, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train_ds")
+    run_prepare(vigor_world, out, model_config(tiny_models), stages=("images", "dinov2", "height"))
+    return out
+
+
+def _weights(run: Path) -> dict:
+    return torch.load(run / "last.pt", weights_only=False)["model"]
+
+
+def test_resume_continues_to_the_same_weights(featured, tmp_path):
+    torch.set_num_threads(1)
+    manifest = str(featured / "manifest.json")
+    steps = ("train.epochs=5", "stream.batch_size=4")
+    run_train(manifest, "same_area/train", train_config(TINY, (*steps, "train.max_steps=7")), tmp_path / "a",
+              log=lambda *_: None)
+    run_train(manifest, "same_area/train", train_config(TINY, (*steps, "train.max_steps=3")), tmp_path / "b",
+              log=lambda *_: None)
+    run_train(manifest, "same_area/train", train_config(TINY, (*steps, "train.max_steps=7")), tmp_path / "b",
+              log=lambda *_: None)  # resumed mid-epoch from b/last.pt
+    a, b = _weights(tmp_path / "a"), _weights(tmp_path / "b")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
+    rows = list(csv.DictReader(open(tmp_path / "b" / "train_log.csv")))
+    assert [int(r["step"]) for r in rows] == list(range(1, 8))
+
+
+def test_checkpoint_from_another_config_is_refused(featured, tmp_path):
+    manifest = str(featured / "manifest.json")
+    run_train(manifest, "same_area/train", train_config(TINY, ("train.max_steps=1",)), tmp_path,
+              log=lambda *_: None)
+    with pytest.raises(CheckpointError, match="another model config"):
+        run_train(manifest, "same_area/train", train_config(TINY, ("train.max_steps=2", "model.d_model=16")),
+                  tmp_path, log=lambda *_: None)
+
+
+def test_missing_features_and_split_are_clear_errors(vigor_world, tmp_path):
+    images_only = tmp_path / "images"
+    run_prepare(vigor_world, images_only)
+    with pytest.raises(StreamError, match="no cached DINOv2 features"):
+        run_train(str(images_only / "manifest.json"), "same_area/train", train_config(TINY, ()), tmp_path / "r")
+    with pytest.raises(StreamError, match="no split 'same_area/trian'"):
+        run_train(str(images_only / "manifest.json"), "same_area/trian", train_config(TINY, ()), tmp_path / "r")
+
+
+def test_cli_train_then_evaluate(featured, tmp_path):
+    manifest = str(featured / "manifest.json")
+    run = subprocess.run([PIPELINE, "train", "--manifest", manifest, "--config", TINY, "--set", "train.epochs=2",
+                          "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    for name in ("last.pt", "train_log.csv", "val_log.csv", "loss.png", "config.json"):
+        assert (tmp_path / "run" / name).is_file(), name
+    out_csv = tmp_path / "eval.csv"
+    ckpt = str(tmp_path / "run" / "last.pt")
+    run = subprocess.run([PIPELINE, "evaluate", "--manifest", manifest, "--checkpoint", ckpt,
+                          "--config", TINY, "--split", "same_area/test", "--split", "cross_area/test",
+                          "--orientation", "known", "--orientation", "unknown", "--ransac",
+                          "--out-csv", str(out_csv), "--out", str(tmp_path / "eval")],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    rows = list(csv.DictReader(open(out_csv)))
+    assert len(rows) == 8 and list(rows[0]) == ["split", "orientation", "ransac", "n", "loc_mean_m",
+                                                "loc_median_m", "ori_mean_deg", "ori_median_deg"]
+    assert "loc mean" in run.stdout and (tmp_path / "eval" / "samples.png").is_file()
+    assert len(list((tmp_path / "eval").glob("*.parquet"))) == 8

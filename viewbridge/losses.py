@@ -1,0 +1,64 @@
+"""Training losses (paper Sec. 3.4, supplementary B), in the pose convention q = R p + t."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def vce_loss(r_hat, t_hat, r, t, points: int = 100, extent_m: float = 5.0,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+    """Virtual correspondence error: mean distance between points mapped by the true and the
+    predicted pose, for ``points`` points uniform in an ``extent_m`` square about the origin."""
+    p = (torch.rand(points, 2, generator=generator, device="cpu").to(r.device) - 0.5) * extent_m
+    true = torch.einsum("bij,kj->bki", r, p) + t[:, None]
+    pred = torch.einsum("bij,kj->bki", r_hat, p) + t_hat[:, None]
+    return (pred - true).norm(dim=-1).mean()
+
+
+def cell_index(points_m: torch.Tensor, n: int, extent_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest BEV cell (row-major, row 0 north) of metric points, and whether it is on the grid."""
+    spacing = extent_m / (n - 1)
+    col = torch.round((points_m[..., 0] + extent_m / 2) / spacing).long()
+    row = torch.round((extent_m / 2 - points_m[..., 1]) / spacing).long()
+    inside = (col >= 0) & (col < n) & (row >= 0) & (row < n)
+    return row.clamp(0, n - 1) * n + col.clamp(0, n - 1), inside
+
+
+def _sample_cells(b: int, n2: int, count: int, generator, device) -> torch.Tensor:
+    return torch.randint(0, n2, (b, count), generator=generator, device="cpu").to(device)
+
+
+def matching_loss(s_orig, grid_m, r, t, n: int, extent_m: float, samples: int = 1024,
+                  generator: torch.Generator | None = None):
+    """Bidirectional InfoNCE on the raw similarity; also returns the ground->satellite pairs."""
+    b, n2, _ = s_orig.shape
+    gi = _sample_cells(b, n2, samples, generator, s_orig.device)
+    q = grid_m[gi]
+    p_true = torch.einsum("bji,bkj->bki", r, q - t[:, None])  # p = R^T (q - t)
+    sj, ok = cell_index(p_true, n, extent_m)
+    logp = F.log_softmax(s_orig, dim=2)
+    g2s = -torch.gather(torch.gather(logp, 1, gi[..., None].expand(-1, -1, n2)), 2, sj[..., None])[..., 0]
+    si = _sample_cells(b, n2, samples, generator, s_orig.device)
+    q_true = torch.einsum("bij,bkj->bki", r, grid_m[si]) + t[:, None]
+    gj, ok2 = cell_index(q_true, n, extent_m)
+    logq = F.log_softmax(s_orig, dim=1)
+    s2g = -torch.gather(torch.gather(logq, 2, si[:, None].expand(-1, n2, -1)), 1, gj[:, None])[:, 0]
+    loss = 0.5 * (_masked_mean(g2s, ok) + _masked_mean(s2g, ok2))
+    return loss, (gi, p_true, ok)
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (x * mask).sum() / mask.sum().clamp_min(1)
+
+
+def height_loss(grd_height, height_map, pairs, gsd, sat_size, k: float = 100.0) -> torch.Tensor:
+    """|predicted ground-BEV surface height - pseudo-height at the true satellite point| / K."""
+    gi, p_true, ok = pairs
+    extent = (gsd * sat_size)[:, None]
+    x = 0.5 + p_true[..., 0] / extent
+    y = 0.5 - p_true[..., 1] / extent
+    grid = torch.stack([x, y], -1)[:, :, None] * 2 - 1
+    sat_h = F.grid_sample(height_map[:, None].float(), grid, align_corners=False)[:, 0, :, 0]
+    grd_h = torch.gather(grd_height, 1, gi)
+    return _masked_mean((grd_h - sat_h).abs() / k, ok)

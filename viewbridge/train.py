@@ -1,0 +1,214 @@
+"""The trainer: AdamW on streamed batches, exact resume, DDP, AMP, logs and a loss plot.
+
+Loaders are duck-typed (iterable of batch dicts with ``set_epoch``, ``state_dict`` and
+``load_state_dict``), so this module needs nothing from the data pipeline.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from viewbridge.evaluate import evaluate_loader
+from viewbridge.losses import height_loss, matching_loss, vce_loss
+from viewbridge.model.config import ModelConfig
+from viewbridge.model.viewbridge import ViewBridge
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 100
+    lr: float = 1e-4
+    weight_decay: float = 1e-2
+    seed: int = 0
+    vce_points: int = 100
+    vce_extent_m: float = 5.0
+    match_samples: int = 1024
+    height_k: float = 100.0
+    use_height_loss: bool = True
+    vce_weight: float = 1.0  # the paper sums the three losses with weight 1
+    match_weight: float = 1.0
+    height_weight: float = 1.0
+    max_steps: int | None = None  # stop (and checkpoint) after this many steps in total
+    checkpoint_every: int = 0  # steps; 0: at the end of every epoch only
+    known_orientation: bool = False  # the heading is given: the pose solver fits translation only
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+def batch_to(batch: dict, device: str) -> dict:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def losses(model, out: dict, batch: dict, cfg: TrainConfig, generator) -> dict:
+    mcfg = cfg.model
+    core = model.module if hasattr(model, "module") else model
+    r, t = batch["R"], batch["t"]
+    vce = vce_loss(out["R"], out["t"], r, t, cfg.vce_points, cfg.vce_extent_m, generator)
+    match, pairs = matching_loss(out["s_orig"], core.grid_m, r, t, mcfg.bev_n, mcfg.extent_m,
+                                 cfg.match_samples, generator)
+    total = cfg.vce_weight * vce + cfg.match_weight * match
+    terms = {"vce": vce, "match": match}
+    if cfg.use_height_loss and "height" in batch:
+        h = height_loss(out["grd_height"], batch["height"], pairs, batch["gsd"], batch["sat_size"],
+                        cfg.height_k)
+        total, terms["height"] = total + cfg.height_weight * h, h
+    terms["loss"] = total
+    return terms
+
+
+def _distributed() -> tuple[int, int]:
+    if int(os.environ.get("WORLD_SIZE", 1)) > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, epoch: int, step: int, loader,
+                    generator) -> None:
+    core = model.module if hasattr(model, "module") else model
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"model": core.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
+                "stream": loader.state_dict(), "generator": generator.get_state(),
+                "torch_rng": torch.get_rng_state(), "model_config": asdict(cfg.model),
+                "model_hash": cfg.model.hash(), "train_config": {k: v for k, v in asdict(cfg).items()
+                                                                 if k != "model"}}, tmp)
+    os.replace(tmp, path)
+
+
+def load_model(path: str | Path, device: str = "cpu") -> tuple[ViewBridge, ModelConfig]:
+    """A trained model from a checkpoint, with the config it was trained with."""
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    cfg = ModelConfig(**ckpt["model_config"])
+    model = ViewBridge(cfg).to(device)
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), cfg
+
+
+def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device: str | None = None,
+          log=print) -> dict:
+    """Train (or resume from ``out_dir/last.pt``) and return the final metrics."""
+    out = Path(out_dir)
+    rank, world = _distributed()
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = ViewBridge(cfg.model).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    generator = torch.Generator().manual_seed(cfg.seed + rank)
+    epoch, step = 0, 0
+    ckpt_path = out / "last.pt"
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        if ckpt["model_hash"] != cfg.model.hash():
+            raise CheckpointError(f"{ckpt_path}: made with another model config "
+                                  f"({ckpt['model_config']}); use another --out or the same config")
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        generator.set_state(ckpt["generator"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        epoch, step = ckpt["epoch"], ckpt["step"]
+        loader.load_state_dict(ckpt["stream"])
+        log(f"resumed from {ckpt_path}: epoch {epoch}, step {step}")
+    else:
+        loader.set_epoch(epoch)
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(model)
+    out.mkdir(parents=True, exist_ok=True)
+    amp = device.startswith("cuda")
+    log_file = out / "train_log.csv"
+    fields = ["step", "epoch", "loss", "vce", "match", "height", "lr", "seconds"]
+    if rank == 0 and not log_file.exists():
+        with open(log_file, "w", newline="") as f:
+            csv.writer(f).writerow(fields)
+    start = time.perf_counter()
+    metrics = {}
+    while epoch < cfg.epochs:
+        model.train()
+        for batch in loader:
+            batch = batch_to(batch, device)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+                o = model(batch["grd_dino"], batch["sat_dino"], batch["gsd"], batch["sat_size"],
+                          sample_matches=True, generator=generator,
+                          known_yaw=batch["yaw"] if cfg.known_orientation else None)
+            terms = losses(model, o, batch, cfg, generator)
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            opt.step()
+            step += 1
+            if rank == 0:
+                with open(log_file, "a", newline="") as f:
+                    csv.writer(f).writerow([step, epoch] + [f"{float(terms[k]):.5f}" if k in terms else ""
+                                                            for k in fields[2:6]]
+                                           + [cfg.lr, f"{time.perf_counter() - start:.1f}"])
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and rank == 0:
+                save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator)
+            if cfg.max_steps and step >= cfg.max_steps:
+                if rank == 0:
+                    save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator)
+                return _finish(out, metrics, rank)
+        epoch += 1
+        loader.set_epoch(epoch)
+        if rank == 0:
+            save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator)
+        if val_loader is not None and rank == 0:
+            core = model.module if hasattr(model, "module") else model
+            records = evaluate_loader(core, val_loader, device, known_orientation=cfg.known_orientation)
+            metrics = {"epoch": epoch, "step": step,
+                       "val_loc_mean_m": float(np.mean([r["loc_err_m"] for r in records])),
+                       "val_loc_median_m": float(np.median([r["loc_err_m"] for r in records]))}
+            _append_csv(out / "val_log.csv", metrics)
+            log(f"epoch {epoch}: step {step}, val mean {metrics['val_loc_mean_m']:.2f} m")
+    return _finish(out, metrics, rank)
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def _finish(out: Path, metrics: dict, rank: int) -> dict:
+    if rank == 0:
+        plot_losses(out / "train_log.csv", out / "loss.png")
+    return metrics
+
+
+def plot_losses(log_csv: Path, png: Path, width: int = 900, height: int = 420) -> None:
+    """A loss-per-step plot (drawn with OpenCV: no plotting dependency)."""
+    import cv2
+
+    rows = list(csv.DictReader(open(log_csv)))
+    if not rows:
+        return
+    canvas = np.full((height, width, 3), 255, np.uint8)
+    colours = {"loss": (0, 0, 0), "vce": (200, 80, 0), "match": (0, 140, 0), "height": (0, 0, 200)}
+    margin = 50
+    steps = np.array([float(r["step"]) for r in rows])
+    values = {k: np.array([float(r[k]) for r in rows if r[k]]) for k in colours if rows[0][k]}
+    top = max(float(v.max()) for v in values.values()) or 1.0
+    for i, (name, v) in enumerate(values.items()):
+        xs = margin + (steps[: len(v)] - steps[0]) / max(steps[-1] - steps[0], 1) * (width - 2 * margin)
+        ys = height - margin - v / top * (height - 2 * margin)
+        pts = np.stack([xs, ys], 1).astype(np.int32)
+        cv2.polylines(canvas, [pts], False, colours[name], 2, cv2.LINE_AA)
+        cv2.putText(canvas, f"{name} {v[-1]:.3f}", (margin + 150 * i, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
+                    colours[name], 1, cv2.LINE_AA)
+    cv2.rectangle(canvas, (margin, margin), (width - margin, height - margin), (150, 150, 150), 1)
+    cv2.putText(canvas, f"step {int(steps[0])}..{int(steps[-1])}   max {top:.2f}",
+                (margin, height - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (80, 80, 80), 1, cv2.LINE_AA)
+    cv2.imwrite(str(png), canvas)
+
