@@ -94,7 +94,9 @@ def build_city(rng: np.random.Generator, bounds: tuple[float, float, float, floa
     boxes, kinds = _place_boxes(rng, bounds, offset)
     n = len(boxes)
     facade = rng.uniform(60, 220, (n, 3)).astype(np.float32)
-    roof = rng.uniform(40, 230, (n, 3)).astype(np.float32)
+    # roofs share their building's material (a darker shade), as real roofs and walls often do:
+    # that is what lets a model relate what the street sees to what the satellite sees
+    roof = facade * rng.uniform(0.75, 0.9, (n, 1)).astype(np.float32)
     facade[kinds == 1] = np.float32([40, 110, 50])
     roof[kinds == 1] = np.float32([30, 120, 45])
     city = City(boxes, kinds, facade, roof, (e_min, n_max), ground, ground.copy(),

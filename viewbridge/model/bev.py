@@ -98,7 +98,8 @@ class GroundBEV(nn.Module):
         self.register_buffer("bev_ref", torch.stack([xx, yy], -1).view(-1, 1, 2))
         self.queries = nn.Parameter(torch.randn(cfg.bev_n**2, cfg.d_model) * 0.02)
         self.pos = nn.Parameter(torch.randn(cfg.bev_n**2, cfg.d_model) * 0.02)
-        self.input = nn.Linear(cfg.feature_dim, cfg.d_model)
+        # tokens enter at unit scale: otherwise the learned queries swamp the panorama's content
+        self.input = nn.Sequential(nn.LayerNorm(cfg.feature_dim), nn.Linear(cfg.feature_dim, cfg.d_model))
         self.layers = nn.ModuleList(GroundLayer(cfg, heights) for _ in range(cfg.layers))
         self.head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
                                   nn.Linear(cfg.d_model, cfg.desc_dim))
@@ -120,7 +121,7 @@ class SatelliteBEV(nn.Module):
         super().__init__()
         self.register_buffer("grid_m", torch.tensor(geometry.bev_grid(cfg.bev_n, cfg.extent_m),
                                                     dtype=torch.float32).view(-1, 2))
-        self.proj = nn.Sequential(nn.Linear(cfg.feature_dim, cfg.d_model), nn.GELU(),
+        self.proj = nn.Sequential(nn.LayerNorm(cfg.feature_dim), nn.Linear(cfg.feature_dim, cfg.d_model), nn.GELU(),
                                   nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
                                   nn.Linear(cfg.d_model, cfg.desc_dim))
 
