@@ -1,4 +1,4 @@
-"""`pipeline demo`: the main job end to end on a built-in synthetic world."""
+"""`pipeline demo`: the main job end to end on built-in synthetic worlds and tiny models."""
 
 from __future__ import annotations
 
@@ -7,30 +7,57 @@ from pathlib import Path
 import click
 
 from pipeline.config import load_config
-from pipeline.inspect_sample import inspect_images
+from pipeline.inspect_sample import inspect_cvfm, inspect_images
 from pipeline.jobs import prepare
-from pipeline.sources.vigor import read_vigor
+from pipeline.models import make_tiny_models
+from pipeline.sources import read_source
 from pipeline.summary import format_summary
+from pipeline.synth.dressd_layout import write_dressd_world
 from pipeline.synth.vigor_layout import write_vigor_world
+from pipeline.training import format_results, run_evaluate, run_train, train_config
 from pipeline.verify import verify
+
+SMALL = ("shard_size=8", "pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3",
+         "dinov2.pano_input=[182,364]", "dinov2.sat_input=[182,182]", "height.size=64")
+TINY_TRAIN = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.yaml")
+
+
+def _prepare(dataset: str, world: Path, out: Path, overrides: tuple, workers: int, stages=("images",),
+             models: dict | None = None):
+    config = load_config(dataset, overrides=overrides)
+    if models:
+        config["dinov2"]["weights"], config["height"]["weights"] = models["dinov2"], models["depth-anything"]
+    source = read_source(dataset, str(world), config)
+    result = prepare(source, config, out, workers=workers, stages=stages)
+    click.echo(format_summary(result, dataset))
+    report = verify(str(out / "manifest.json"))
+    if not report.ok:
+        raise click.ClickException(report.problems[0])
+    click.echo(f"      verify OK: {report.shards} shards, {report.samples} samples")
+    return source
 
 
 def run_demo(out: Path, panoramas: int, workers: int) -> None:
-    world, data = out / "vigor_world", out / "vigor_shards"
-    click.echo(f"[1/4] synth: a {panoramas}-panorama VIGOR-layout world -> {world}")
-    info = write_vigor_world(world, panoramas=panoramas, seed=0, workers=workers)
-    click.echo(f"      {info['panoramas']} panoramas, {info['satellite']} satellite tiles")
-    click.echo(f"[2/4] prepare --dataset vigor -> {data}")
-    config = load_config("vigor", overrides=("shard_size=16",))
-    source = read_vigor(str(world), config["labels"], config["semi_positives"],
-                        config["val_fraction"], config["split_seed"])
-    result = prepare(source, config, data, workers=workers)
-    click.echo(format_summary(result, "vigor"))
-    click.echo("[3/4] verify")
-    report = verify(str(data / "manifest.json"))
-    if not report.ok:
-        raise click.ClickException(report.problems[0])
-    click.echo(f"      OK: {report.shards} shards, {report.samples} samples")
-    png = out / "sample.png"
-    meta = inspect_images(str(data / "manifest.json"), source.samples[0].key, str(png))
-    click.echo(f"[4/4] inspect {meta['key']} -> {png}")
+    click.echo(f"[1/6] synth: a {panoramas}-panorama VIGOR-layout world, tiny models")
+    write_vigor_world(out / "vigor_world", panoramas=panoramas, seed=0, workers=workers)
+    models = {k: str(v) for k, v in make_tiny_models(out / "models").items()}
+    click.echo("[2/6] prepare --dataset vigor --stages images,dinov2,height")
+    data = out / "vigor_shards"
+    source = _prepare("vigor", out / "vigor_world", data, SMALL, workers, ("images", "dinov2", "height"), models)
+    png = out / "vigor_sample.png"
+    inspect_images(str(data / "manifest.json"), source.samples[0].key, str(png))
+    click.echo(f"[3/6] inspect -> {png}")
+    click.echo("[4/6] synth --layout dressd, build-cvfm")
+    write_dressd_world(out / "dressd_world", panoramas=12, seed=0, workers=workers)
+    cvfm = out / "cvfm"
+    cvfm_source = _prepare("cvfm", out / "dressd_world", cvfm, ("shard_size=6",), workers)
+    inspect_cvfm(str(cvfm / "manifest.json"), cvfm_source.samples[0].key, str(out / "cvfm_sample.png"))
+    click.echo(f"      inspect -> {out / 'cvfm_sample.png'}")
+    click.echo("[5/6] train (tiny configuration, 2 epochs) from the stream")
+    cfg = train_config(TINY_TRAIN, ("train.epochs=2",))
+    run_train(str(data / "manifest.json"), "same_area/train", cfg, str(out / "run"), log=click.echo)
+    click.echo("[6/6] evaluate")
+    rows = [run_evaluate(str(data / "manifest.json"), "same_area/test", str(out / "run" / "last.pt"), ori, False,
+                         cfg, None)[0] for ori in ("known", "unknown")]
+    click.echo(format_results(rows))
+    click.echo(f"demo: everything is under {out}/ (a 2-epoch tiny model localises no better than the crop centre)")

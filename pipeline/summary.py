@@ -20,10 +20,11 @@ def format_summary(result, dataset: str) -> str:
         lines += [f"    {r:<{width}}  {n}" for r, n in result.by_reason.items()]
     store = result.info.get("storage")
     if store:
-        lines.append("  storage per sample, and for the full VIGOR (105,214 panoramas):")
+        vigor = dataset == "vigor"
+        lines.append("  storage per sample" + (", and for the full VIGOR (105,214 panoramas):" if vigor else ":"))
         for stage, b in store["bytes_per_sample_by_stage"].items():
-            full = store["full_vigor_estimate_gb"][stage]
-            lines.append(f"    {stage:<8} {b / 1e3:9.1f} kB   ~{full:.1f} GB")
+            full = f"   ~{store['full_vigor_estimate_gb'][stage]:.1f} GB" if vigor else ""
+            lines.append(f"    {stage:<8} {b / 1e3:9.1f} kB{full}")
     if result.info.get("missing_cities"):
         lines.append(f"  absent cities: {', '.join(result.info['missing_cities'])}")
     if result.info.get("missing_splits"):

@@ -148,7 +148,7 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
             step += 1
             if rank == 0:
                 with open(log_file, "a", newline="") as f:
-                    csv.writer(f).writerow([step, epoch] + [f"{float(terms[k]):.5f}" if k in terms else ""
+                    csv.writer(f).writerow([step, epoch] + [f"{terms[k].item():.5f}" if k in terms else ""
                                                             for k in fields[2:6]]
                                            + [cfg.lr, f"{time.perf_counter() - start:.1f}"])
             if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and rank == 0:

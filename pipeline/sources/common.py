@@ -22,3 +22,13 @@ def protocol_roles(key: str, city: str, same_area: str, in_cross_area: bool,
         else:
             roles["cross_area"] = "test"
     return roles
+
+
+def missing_protocol_splits(present: list[str], cross_train: tuple[str, ...], cross_test: tuple[str, ...]) -> list:
+    """Protocol splits that a partial download cannot fill (same-area ones exist with any city)."""
+    missing = []
+    if not set(cross_train) & set(present):
+        missing += ["cross_area/train", "cross_area/val"]
+    if not set(cross_test) & set(present):
+        missing.append("cross_area/test")
+    return missing

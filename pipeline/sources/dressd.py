@@ -17,7 +17,7 @@ import hashlib
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import protocol_roles
+from pipeline.sources.common import missing_protocol_splits, protocol_roles
 from pipeline.sources.vigor import LayoutError, SourceIndex, _join
 
 CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
@@ -133,13 +133,9 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
     if not present:
         raise LayoutError(f"{root}: none of the DReSS-D cities {', '.join(CITIES)} has a split folder "
                           f"under {SPLIT_DIR}/ and images under <root>/<City>/panorama/")
-    missing_splits = []
-    if not set(CROSS_AREA_TRAIN) & set(present):
-        missing_splits += ["cross_area/train", "cross_area/val"]
-    if not set(CROSS_AREA_TEST) & set(present):
-        missing_splits.append("cross_area/test")
     info = {"root": root, "label_folder": _join(base, SPLIT_DIR), "cities": present,
-            "missing_cities": missing, "missing_splits": missing_splits,
+            "missing_cities": missing,
+            "missing_splits": missing_protocol_splits(present, CROSS_AREA_TRAIN, CROSS_AREA_TEST),
             "split_fingerprint": fingerprint.hexdigest()}
     if accept is not None:
         info["accept_list_unmatched"] = sorted(accept - accepted)

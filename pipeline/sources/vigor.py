@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import protocol_roles
+from pipeline.sources.common import missing_protocol_splits, protocol_roles
 from viewbridge import geometry
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
@@ -174,11 +174,7 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
     if not present:
         raise LayoutError(f"{root}: none of the VIGOR cities {', '.join(CITIES)} has labels under "
                           f"{folder} and images under <root>/<City>/panorama/")
-    protocols_missing = []
-    if not set(CROSS_AREA_TRAIN) & set(present):
-        protocols_missing += ["cross_area/train", "cross_area/val"]
-    if not set(CROSS_AREA_TEST) & set(present):
-        protocols_missing.append("cross_area/test")
     info = {"root": root, "label_folder": folder, "cities": present, "missing_cities": missing,
-            "missing_splits": protocols_missing, "split_fingerprint": fingerprint.hexdigest()}
+            "missing_splits": missing_protocol_splits(present, CROSS_AREA_TRAIN, CROSS_AREA_TEST),
+            "split_fingerprint": fingerprint.hexdigest()}
     return SourceIndex(samples, quarantine, inputs, info)
