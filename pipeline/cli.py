@@ -160,13 +160,10 @@ def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -
     from pipeline.manifest import load_manifest
 
     if key is None:
-        import fsspec
-        import pyarrow.parquet as pq
-
         from pipeline.manifest import shard_url
+        from pipeline.remote import read_parquet
 
-        with fsspec.open(shard_url(manifest, "index.parquet"), "rb") as f:
-            key = pq.read_table(f, columns=["key"])["key"][0].as_py()
+        key = read_parquet(shard_url(manifest, "index.parquet"), columns=["key"])["key"][0].as_py()
     try:
         if load_manifest(manifest)["dataset"] == "cvfm":
             meta = inspect_cvfm(manifest, key, out_png, matches)
@@ -303,3 +300,36 @@ def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, 
             w.writeheader()
             w.writerows(rows)
         click.echo(f"csv: {out_csv}")
+
+
+def entry() -> None:
+    """The console script: run a command, then leave through ``os._exit``.
+
+    Commands close what they open (clusters, files, servers) before they return. Native libraries
+    loaded together here (torch, pyarrow, OpenCV) can abort at interpreter teardown, intermittently
+    and under load ("terminate called without an active exception"); exiting directly after the
+    command, with the streams flushed, keeps the exit code the command chose.
+    """
+    import os
+    import traceback
+
+    code = 0
+    try:
+        main(standalone_mode=False)
+    except click.exceptions.Exit as err:
+        code = err.exit_code
+    except click.ClickException as err:
+        err.show()
+        code = err.exit_code
+    except click.Abort:
+        click.echo("Aborted!", err=True)
+        code = 1
+    except SystemExit as err:
+        code = err.code if isinstance(err.code, int) else (0 if err.code is None else 1)
+    except BaseException:  # noqa: BLE001 - a bug: show it, fail
+        traceback.print_exc()
+        code = 1
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    os._exit(code)

@@ -7,11 +7,10 @@ import io
 
 import fsspec
 import numpy as np
-import pyarrow.parquet as pq
 
 from pipeline.codecs import decode_member
 from pipeline.manifest import load_manifest, shard_url
-from pipeline.remote import fetch_verified
+from pipeline.remote import fetch_verified, read_parquet
 from pipeline.shards import iter_samples
 from pipeline.stages.cvfm import decode_field
 from viewbridge.metrics import MatchScore, cvfm_scores, dense_scores
@@ -42,8 +41,7 @@ def load_fields(manifest_url: str) -> tuple[dict, dict]:
 
 def load_predictions(path: str) -> dict:
     """key -> (grd_xy, sat_xy) sorted by rank, from Parquet with the documented columns."""
-    with fsspec.open(path, "rb") as f:
-        table = pq.read_table(f)
+    table = read_parquet(path)
     missing = [c for c in COLUMNS if c not in table.column_names]
     if missing:
         raise EvaluationError(f"{path}: missing column(s) {', '.join(missing)}; expected "

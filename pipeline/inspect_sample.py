@@ -9,10 +9,10 @@ import cv2
 import fsspec
 import numpy as np
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from pipeline.codecs import decode_member
 from pipeline.manifest import load_manifest, shard_url
+from pipeline.remote import read_parquet
 from pipeline.shards import iter_samples
 from viewbridge import geometry
 
@@ -23,8 +23,7 @@ YELLOW, RED, GREEN, WHITE = (0, 255, 255), (0, 0, 255), (0, 200, 0), (255, 255, 
 def read_sample(manifest_url: str, key: str) -> tuple[dict, dict]:
     """(manifest, {ext: decoded member}) of one sample from every stage's shard."""
     manifest = load_manifest(manifest_url)
-    with fsspec.open(shard_url(manifest_url, "index.parquet"), "rb") as f:
-        index = pq.read_table(f, columns=["key", "shard"])
+    index = read_parquet(shard_url(manifest_url, "index.parquet"), columns=["key", "shard"])
     hit = index.filter(pc.equal(index["key"], key))
     if hit.num_rows == 0:
         raise KeyError(f"{key!r} is not in {manifest_url} (see index.parquet for the keys)")

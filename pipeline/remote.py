@@ -151,3 +151,15 @@ class LocalVerifier:
         import io
 
         return io.BytesIO(data)
+
+
+def read_parquet(url: str, columns: list[str] | None = None):
+    """A Parquet table from any fsspec URL, read from memory.
+
+    pyarrow reading through a Python file object can race its I/O threads at interpreter exit
+    ("terminate called without an active exception"); an in-memory buffer avoids that.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    return pq.read_table(pa.BufferReader(read_url(url)), columns=columns)

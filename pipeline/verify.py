@@ -7,11 +7,11 @@ import io
 from dataclasses import dataclass, field
 
 import fsspec
-import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from pipeline.codecs import MemberError, decode_member
 from pipeline.manifest import load_manifest, shard_url
+from pipeline.remote import read_parquet
 from pipeline.shards import iter_samples
 
 
@@ -72,8 +72,7 @@ def verify(manifest_url: str, decode: bool = True, progress: bool = False) -> Ve
     for name, expected in (("index.parquet", counts["written"]),
                            ("quarantine.parquet", counts["quarantined"])):
         url = shard_url(manifest_url, name)
-        with fsspec.open(url, "rb") as f:
-            rows = pq.read_metadata(f).num_rows
+        rows = read_parquet(url).num_rows
         if rows != expected:
             report.problems.append(f"{url}: {rows} rows, manifest counts {expected}")
     per_stage: dict[str, int] = {}
