@@ -87,11 +87,3 @@ def iter_samples(fileobj, url: str = "", select=None) -> Iterator[tuple[str, dic
         key = sample.pop("__key__")
         sample.pop("__url__", None)
         yield key, sample
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
