@@ -32,3 +32,10 @@ def missing_protocol_splits(present: list[str], cross_train: tuple[str, ...], cr
     if not set(cross_test) & set(present):
         missing.append("cross_area/test")
     return missing
+
+
+def file_names(fs, folder: str) -> set[str]:
+    """Names of the entries of ``folder`` from one listing (empty when the folder is absent)."""
+    if not fs.isdir(folder):
+        return set()
+    return {p.rsplit("/", 1)[-1] for p in fs.ls(folder, detail=False)}

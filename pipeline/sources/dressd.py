@@ -17,7 +17,7 @@ import hashlib
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import missing_protocol_splits, protocol_roles
+from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles
 from pipeline.sources.vigor import LayoutError, SourceIndex, _join
 
 CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
@@ -67,9 +67,8 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
             missing.append(city)
             continue
         present.append(city)
-        panos = {p.rsplit("/", 1)[-1] for p in fs.ls(_join(base, city, "panorama"), detail=False)}
-        sat_dirs = {p.rsplit("/", 1)[-1] for p in fs.ls(_join(base, city, "sat_img"), detail=False)} \
-            if fs.isdir(_join(base, city, "sat_img")) else set()
+        panos = file_names(fs, _join(base, city, "panorama"))
+        sat_dirs = file_names(fs, _join(base, city, "sat_img"))
         entries: dict[str, dict] = {}
         for role, name in SPLIT_FILES.items():
             path = _join(split_folder, f"{name}.txt")

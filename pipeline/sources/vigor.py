@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import missing_protocol_splits, protocol_roles
+from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles
 from viewbridge import geometry
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
@@ -107,9 +107,8 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
             missing.append(city)
             continue
         present.append(city)
-        panos = {p.rsplit("/", 1)[-1] for p in fs.ls(_join(base, city, "panorama"), detail=False)}
-        sats = {p.rsplit("/", 1)[-1] for p in fs.ls(_join(base, city, "satellite"), detail=False)} \
-            if fs.isdir(_join(base, city, "satellite")) else set()
+        panos = file_names(fs, _join(base, city, "panorama"))
+        sats = file_names(fs, _join(base, city, "satellite"))
         entries: dict[str, dict] = {}
         for role in ("train", "test", "all"):
             if files[role] is None:
