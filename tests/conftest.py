@@ -41,6 +41,14 @@ def truth(vigor_world) -> dict:
     return json.loads((vigor_world / "_synth" / "truth.json").read_text())
 
 
+@pytest.fixture(scope="session")
+def small_dataset(vigor_world, tmp_path_factory) -> Path:
+    """The world prepared once with the small config; tests that damage it work on a copy."""
+    out = tmp_path_factory.mktemp("small_dataset")
+    run_prepare(vigor_world, out)
+    return out
+
+
 @pytest.fixture
 def world_copy(vigor_world, tmp_path) -> Path:
     """A private copy of the world that a test may corrupt."""

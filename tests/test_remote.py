@@ -13,7 +13,6 @@ import pytest
 
 from pipeline.stream import open_stream
 from pipeline.verify import verify
-from tests.conftest import run_prepare
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 
@@ -24,10 +23,8 @@ class _Quiet(SimpleHTTPRequestHandler):
 
 
 @pytest.fixture(scope="module")
-def dataset(vigor_world, tmp_path_factory):
-    out = tmp_path_factory.mktemp("remote_ds")
-    run_prepare(vigor_world, out)
-    return out
+def dataset(small_dataset):
+    return small_dataset
 
 
 @pytest.fixture

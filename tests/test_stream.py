@@ -10,15 +10,12 @@ import pytest
 
 from pipeline.remote import ShardChecksumError, UnsafeManifestError
 from pipeline.stream import StreamError, open_stream
-from tests.conftest import run_prepare
 from viewbridge import geometry
 
 
 @pytest.fixture(scope="module")
-def dataset(vigor_world, tmp_path_factory):
-    out = tmp_path_factory.mktemp("stream_ds")
-    run_prepare(vigor_world, out)
-    return out
+def dataset(small_dataset):
+    return small_dataset
 
 
 def _split_keys(dataset, protocol="same_area", role="train"):

@@ -12,16 +12,13 @@ import pytest
 from pipeline.manifest import load_manifest
 from pipeline.remote import UnsafeManifestError
 from pipeline.verify import verify
-from tests.conftest import run_prepare
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 
 
 @pytest.fixture(scope="module")
-def dataset(vigor_world, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds")
-    run_prepare(vigor_world, out)
-    return out
+def dataset(small_dataset):
+    return small_dataset
 
 
 @pytest.fixture
