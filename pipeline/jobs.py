@@ -137,8 +137,8 @@ def dask_client(workers: int, scheduler: str | None):
 
 
 def warm_worker() -> None:
-    """Import the task's modules once per worker, before any task is timed or run."""
-    import pipeline.sample_builder  # noqa: F401  (pulls in OpenCV, fsspec and the stages)
+    """Import the tasks' modules once per worker, before any task is timed or run."""
+    import pipeline.jobs  # noqa: F401  (the task functions: webdataset, torch, OpenCV, fsspec, the stages)
 
 
 def _has_bokeh() -> bool:
@@ -249,7 +249,7 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
     for stage, shash in hashes.items():
         model_markers[stage] = {p.name: m for p in plans if (m := load_committed(out, stage, p, shash))}
         model_todo[stage] = [p for p in plans if p.name not in model_markers[stage]]
-    started = ready = time.perf_counter()
+    started = ready = finished = time.perf_counter()
     processed = 0
     if todo or any(model_todo.values()):
         with dask_client(workers, scheduler) as client:
@@ -266,7 +266,8 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
                 total = sum(markers[p.name]["nsamples"] for p in plans_left)
                 for m in _collect(futures, total, stage, progress, lambda m: m["nsamples"]):
                     model_markers[stage][m["name"]] = m
-    seconds = time.perf_counter() - ready
+            finished = time.perf_counter()  # before the cluster shuts down
+    seconds = finished - ready
     remove_temp_files(out)
     for stage in MODEL_STAGES:  # stages computed by earlier runs stay part of the dataset
         if stage not in model_markers and (found := _stage_markers(out, stage, plans, chash)):
