@@ -7,6 +7,7 @@ is read at its own resolution (nearest-neighbour: no interpolation across depth 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -50,19 +51,29 @@ def decode_depth(data: bytes, name: str, spec: DepthSpec, expected_hw: tuple[int
             raise BadInput("decode_error", f"{name}: OpenCV could not decode the depth map")
         if raw.ndim == 3:
             raw = raw[..., spec.channel or 0]
-        raw = raw.astype(np.float32)
     if raw.shape[:2] != tuple(expected_hw):
         raise BadInput("bad_size", f"{name}: depth map is {raw.shape[1]} x {raw.shape[0]} px, expected "
                                    f"{expected_hw[1]} x {expected_hw[0]} (1/4 of the panorama)")
+    depth = _uint8_table(spec)[raw] if raw.dtype == np.uint8 else to_metres(raw.astype(np.float32), spec)
+    if not np.isfinite(depth).any():
+        raise BadInput("bad_depth", f"{name}: every depth value is invalid (no hit)")
+    return depth
+
+
+def to_metres(raw: np.ndarray, spec: DepthSpec) -> np.ndarray:
+    """Stored values -> metres (float32), NaN where the spec says "no hit"."""
     invalid = ~np.isfinite(raw)
     if spec.invalid_at_or_above is not None:
         invalid |= raw >= spec.invalid_at_or_above
     if spec.invalid_at_or_below is not None:
         invalid |= raw <= spec.invalid_at_or_below
-    depth = np.where(invalid, np.nan, raw * spec.scale_m).astype(np.float32)
-    if not np.isfinite(depth).any():
-        raise BadInput("bad_depth", f"{name}: every depth value is invalid (no hit)")
-    return depth
+    return np.where(invalid, np.nan, raw * spec.scale_m).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _uint8_table(spec: DepthSpec) -> np.ndarray:
+    """:func:`to_metres` of every 8-bit value: decoding an 8-bit map is one table lookup."""
+    return to_metres(np.arange(256, dtype=np.float32), spec)
 
 
 def encode_dressd(range_m: np.ndarray, quality: int = 95) -> bytes:

@@ -34,10 +34,10 @@ IMAGE_FIELDS = {
 CVFM_FIELD = {
     "meaning": "CVFM correspondence field: depth pixel (i, j) is the ground point ((j + 0.5) W / w, "
                "(i + 0.5) H / h) of the stored panorama (w, h = depth_width, depth_height; W, H = "
-               "pano_width, pano_height); sat_xy_dpx[i, j] is its point in the stored satellite crop in "
-               "tenths of a pixel; valid[i, j] = 1 where the depth is a hit, the horizontal distance is "
+               "pano_width, pano_height); (sat_x_dpx, sat_y_dpx)[i, j] is its point in the stored satellite "
+               "crop in tenths of a pixel; valid[i, j] = 1 where the depth is a hit, the horizontal distance is "
                "<= max_distance_m and the point is inside the crop (the valid area)",
-    "codec": "npz: sat_xy_dpx int16 (h, w, 2), valid uint8 (h, w)", "frame": "satellite pixels",
+    "codec": "npz: sat_x_dpx, sat_y_dpx int16 (h, w), valid uint8 (h, w)", "frame": "satellite pixels",
     "stage": "images",
 }
 
@@ -108,6 +108,15 @@ def storage(markers: list[dict], stage_markers: dict[str, list[dict]], written: 
             "full_vigor_estimate_gb": {s: round(v * VIGOR_PANORAMAS / 1e9, 1) for s, v in per_stage.items()}}
 
 
+def image_fields(config: dict) -> dict:
+    """The images stage's members: json always; the images unless a fields-only CVFM build."""
+    if not config.get("store_images", True):
+        return {"json": IMAGE_FIELDS["json"]}
+    fields = {k: v for k, v in IMAGE_FIELDS.items() if k != "sat"}
+    fields[f"sat.{config['sat']['codec']}"] = {**IMAGE_FIELDS["sat"], "codec": config["sat"]["codec"].upper()}
+    return fields
+
+
 def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], counts: dict,
                    by_reason: dict, stage_markers: dict[str, list[dict]] | None = None) -> dict:
     """The manifest of the shards described by ``markers`` (images, in plan order) and stages."""
@@ -122,9 +131,7 @@ def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], 
             entries.append(entry)
     groups = sorted({s["group"] for s in entries})
     splits = {name: [g for g in groups if _in_split(g, name)] for name in SPLIT_NAMES}
-    sat_ext = f"sat.{config['sat']['codec']}"
-    fields = {k: v for k, v in IMAGE_FIELDS.items() if k != "sat"}
-    fields[sat_ext] = {**IMAGE_FIELDS["sat"], "codec": config["sat"]["codec"].upper()}
+    fields = image_fields(config)
     if config["dataset"] == "cvfm":
         fields["cvfm.npz"] = CVFM_FIELD
     for stage, ms in stage_markers.items():
