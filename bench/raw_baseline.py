@@ -32,8 +32,8 @@ class RawVigor(Dataset):
         return {"key": s.key,  # the stream's layout: channels-last uint8 RGB
                 "pano": torch.from_numpy(cv2.cvtColor(pano, cv2.COLOR_BGR2RGB)),
                 "sat": torch.from_numpy(cv2.cvtColor(crop.image, cv2.COLOR_BGR2RGB)),
-                "cam_xy": torch.tensor([crop.cam_x, crop.cam_y], dtype=torch.float32),
-                "gsd": torch.tensor(crop.gsd, dtype=torch.float32), "yaw": torch.tensor(s.yaw)}
+                "cam_xy": torch.tensor([crop.geometry.cam_x, crop.geometry.cam_y], dtype=torch.float32),
+                "gsd": torch.tensor(crop.geometry.gsd, dtype=torch.float32), "yaw": torch.tensor(s.yaw)}
 
 
 def raw_loader(root: str, batch_size: int = 24, num_workers: int = 0, **kw) -> DataLoader:

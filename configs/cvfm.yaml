@@ -3,6 +3,7 @@ extends: dressd
 dataset: cvfm
 shard_size: 500
 max_distance_m: 30.0      # the paper's valid-area cut (horizontal distance from the camera)
+store_images: true        # panorama and satellite crop with each field; false (--fields-only): fields and geometry only
 min_valid_fraction: 0.01  # pairs with a smaller valid share of depth pixels are rejected (low_valid_area)
 pano:
   height: 512

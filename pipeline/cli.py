@@ -107,12 +107,15 @@ def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_
 @click.option("--max-distance", type=float, default=None, help="Valid-area radius in metres (default 30).")
 @click.option("--accept-list", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Keep only these pairs: one key (<City>_<panoid>) or panorama file name a line.")
+@click.option("--fields-only", is_flag=True,
+              help="Store fields and geometry without the images (the images' files are still checked); "
+                   "several times faster. `inspect` then has no pictures to draw on.")
 @click.option("--workers", default=2, show_default=True)
 @click.option("--scheduler", default=None)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
 @click.option("--overwrite", is_flag=True)
 @click.option("--no-progress", is_flag=True)
-def build_cvfm(root, out, max_distance, accept_list, workers, scheduler, overrides, overwrite,
+def build_cvfm(root, out, max_distance, accept_list, fields_only, workers, scheduler, overrides, overwrite,
                no_progress) -> None:
     """Build CVFM correspondence fields (ground pixel -> satellite pixel) from DReSS-D depth."""
     from pathlib import Path
@@ -122,6 +125,8 @@ def build_cvfm(root, out, max_distance, accept_list, workers, scheduler, overrid
         accept = {line.strip() for line in Path(accept_list).read_text().splitlines() if line.strip()}
     if max_distance is not None:
         overrides = (*overrides, f"max_distance_m={max_distance}")
+    if fields_only:
+        overrides = (*overrides, "store_images=false")
     run_job("cvfm", root, out, workers, scheduler, None, overrides, None, "images", None, None, overwrite,
             no_progress, accept)
 
@@ -156,7 +161,7 @@ def verify(manifest: str, no_decode: bool) -> None:
 def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -> None:
     """Draw one sample: panorama with compass marks, satellite crop with camera and north;
     for CVFM, the ground pixels projected onto the satellite image (and matches, if given)."""
-    from pipeline.inspect_sample import inspect_cvfm, inspect_images
+    from pipeline.inspect_sample import InspectError, inspect_cvfm, inspect_images
     from pipeline.manifest import load_manifest
 
     if key is None:
@@ -171,6 +176,8 @@ def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -
             meta = inspect_images(manifest, key, out_png)
     except KeyError as err:
         raise click.ClickException(str(err.args[0])) from None
+    except InspectError as err:
+        raise click.ClickException(str(err)) from None
     click.echo(f"inspect: {key} ({meta['city']}) -> {out_png}")
 
 

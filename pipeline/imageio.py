@@ -54,6 +54,42 @@ def decode(data: bytes, name: str, expected_hw: tuple[int, int] | None = None,
     return image
 
 
+def header_size(data: bytes, name: str, expected_hw: tuple[int, int]) -> tuple[int, int]:
+    """(height, width) of a complete JPEG or PNG read from its header, without decoding the pixels;
+    raises BadInput for incomplete files, unreadable headers and sizes other than ``expected_hw``."""
+    check_complete(data, name)
+    hw = _png_size(data) if data.startswith(PNG_SIG) else _jpeg_size(data)
+    if hw is None:
+        raise BadInput("decode_error", f"{name}: no image size in the file header")
+    if hw != tuple(expected_hw):
+        raise BadInput("bad_size", f"{name}: image is {hw[1]} x {hw[0]} px, "
+                                   f"expected {expected_hw[1]} x {expected_hw[0]}")
+    return hw
+
+
+def _png_size(data: bytes) -> tuple[int, int] | None:
+    if data[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+
+
+JPEG_FRAME_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """Walk the JPEG marker segments to the start-of-frame; None if there is none."""
+    pos = 2
+    while pos + 9 <= len(data) and data[pos] == 0xFF:
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in JPEG_FRAME_MARKERS:
+            return int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big")
+        pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+    return None
+
+
 def jpeg_scale_for(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> int:
     """Largest DCT reduction (1, 2, 4, 8) that still decodes at least the target size."""
     for r in (8, 4, 2):

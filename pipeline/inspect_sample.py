@@ -20,6 +20,18 @@ COMPASS = {"N": 0.0, "E": 90.0, "S": 180.0, "W": -90.0}
 YELLOW, RED, GREEN, WHITE = (0, 255, 255), (0, 0, 255), (0, 200, 0), (255, 255, 255)
 
 
+class InspectError(Exception):
+    """The sample cannot be drawn (the message says why)."""
+
+
+def stored_images(sample: dict, manifest_url: str) -> tuple[np.ndarray, np.ndarray]:
+    """(panorama, satellite crop) of a sample read by :func:`read_sample`."""
+    if "pano.jpg" not in sample:
+        raise InspectError(f"{manifest_url}: a fields-only CVFM build has no images to draw on; rebuild the "
+                           "pairs to look at with images (`pipeline build-cvfm --accept-list keys.txt`)")
+    return sample["pano.jpg"], next(v for k, v in sample.items() if k.startswith("sat."))
+
+
 def read_sample(manifest_url: str, key: str) -> tuple[dict, dict]:
     """(manifest, {ext: decoded member}) of one sample from every stage's shard."""
     manifest = load_manifest(manifest_url)
@@ -84,10 +96,10 @@ def inspect_images(manifest_url: str, key: str, out_png: str) -> dict:
     """Write the picture of one images-stage sample; returns its metadata."""
     _, sample = read_sample(manifest_url, key)
     meta = sample["json"]
-    sat = next(v for k, v in sample.items() if k.startswith("sat."))
+    pano, sat = stored_images(sample, manifest_url)
     caption = (f"{key}  cam=({meta['cam_x']:.1f}, {meta['cam_y']:.1f}) px  gsd={meta['gsd']} m/px  "
                f"yaw={meta['yaw']:.1f} deg")
-    picture = compose(draw_panorama(sample["pano.jpg"], meta["yaw"]), [draw_satellite(sat, meta)],
+    picture = compose(draw_panorama(pano, meta["yaw"]), [draw_satellite(sat, meta)],
                       caption)
     cv2.imwrite(out_png, picture)
     return meta
@@ -139,10 +151,10 @@ def inspect_cvfm(manifest_url: str, key: str, out_png: str, matches_path: str | 
 
     _, sample = read_sample(manifest_url, key)
     meta = sample["json"]
-    sat = next(v for k, v in sample.items() if k.startswith("sat."))
+    pano, sat = stored_images(sample, manifest_url)
     field, valid = decode_field(sample["cvfm.npz"])
     matches = load_predictions(matches_path).get(key) if matches_path else None
-    picture = draw_cvfm(sample["pano.jpg"], sat, field, valid, matches)
+    picture = draw_cvfm(pano, sat, field, valid, matches)
     caption = (f"{key}  valid {meta['valid_fraction']:.1%} of depth pixels within {meta['max_distance_m']} m"
                + (f"  {len(matches[0])} matches, green = within 15 px" if matches else ""))
     cv2.imwrite(out_png, compose(picture, [], caption))

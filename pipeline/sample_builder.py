@@ -10,8 +10,8 @@ from pipeline import imageio
 from pipeline.depth import PRESETS, decode_depth
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.stages import cvfm
-from pipeline.stages.panorama import align_panorama
-from pipeline.stages.satellite import gsd_crop
+from pipeline.stages.panorama import align_panorama, residual_yaw
+from pipeline.stages.satellite import crop_geometry, warp_crop
 from viewbridge import geometry
 
 
@@ -26,19 +26,29 @@ def read_bytes(path: str) -> bytes:
         raise BadInput("read_error", f"{path}: {err}") from None
 
 
-def build_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[str, bytes]]]:
-    """(index row without 'shard', tar members) for one sample; raises BadInput."""
+def build_members(sample: Sample, config: dict, with_images: bool = True
+                  ) -> tuple[dict, list[tuple[str, bytes]]]:
+    """(index row without 'shard', tar members) for one sample; raises BadInput.
+
+    Without images the files are still read and their headers checked (completeness, size), and
+    the row carries the same geometry: the stored images' coordinates do not depend on pixels.
+    """
     pano_cfg, sat_cfg = config["pano"], config["sat"]
-    src_pano_hw = tuple(config["source_sizes"]["pano"])
+    src_pano_hw, src_sat_hw = tuple(config["source_sizes"]["pano"]), tuple(config["source_sizes"]["sat"])
     dst_hw = (pano_cfg["height"], pano_cfg["width"])
-    reduce = imageio.jpeg_scale_for(src_pano_hw, dst_hw)
-    pano = imageio.decode(read_bytes(sample.pano_path), sample.pano_path, src_pano_hw, reduce)
-    pano, yaw = align_panorama(pano, sample.yaw, dst_hw)
-    tile = imageio.decode(read_bytes(sample.sat_path), sample.sat_path,
-                          tuple(config["source_sizes"]["sat"]))
-    cam_src, src_gsd = satellite_geometry(sample, tile.shape[:2])
-    crop = gsd_crop(tile, src_gsd, cam_src, sat_cfg["size"], sat_cfg["gsd"])
-    codec = sat_cfg["codec"]
+    pano_bytes, tile_bytes = read_bytes(sample.pano_path), read_bytes(sample.sat_path)
+    if with_images:
+        pano = imageio.decode(pano_bytes, sample.pano_path, src_pano_hw,
+                              imageio.jpeg_scale_for(src_pano_hw, dst_hw))
+        pano, yaw = align_panorama(pano, sample.yaw, dst_hw)
+        tile = imageio.decode(tile_bytes, sample.sat_path, src_sat_hw)
+        tile_hw = tile.shape[:2]
+    else:
+        imageio.header_size(pano_bytes, sample.pano_path, src_pano_hw)
+        yaw = residual_yaw(sample.yaw, src_pano_hw[1])
+        tile_hw = imageio.header_size(tile_bytes, sample.sat_path, src_sat_hw)
+    cam_src, src_gsd = satellite_geometry(sample, tile_hw)
+    crop = crop_geometry(tile_hw[1], src_gsd, cam_src, sat_cfg["size"], sat_cfg["gsd"])
     row = {
         "key": sample.key, "group": sample.group, "city": sample.city,
         "lat": sample.lat, "lon": sample.lon, "cam_x": crop.cam_x, "cam_y": crop.cam_y,
@@ -50,12 +60,14 @@ def build_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[str, b
         "sat_valid_x1": crop.valid_box[2], "sat_valid_y1": crop.valid_box[3],
         "src_cam_x": cam_src[0], "src_cam_y": cam_src[1], "src_gsd": src_gsd,
     }
-    members = [
+    if not with_images:
+        return row, []
+    codec = sat_cfg["codec"]
+    return row, [
         ("pano.jpg", imageio.encode(pano, "jpg", pano_cfg["jpeg_quality"])),
-        (f"sat.{codec}", imageio.encode(crop.image, codec, sat_cfg["jpeg_quality"],
+        (f"sat.{codec}", imageio.encode(warp_crop(tile, crop), codec, sat_cfg["jpeg_quality"],
                                         sat_cfg["png_level"])),
     ]
-    return row, members
 
 
 def read_corner_box(path: str) -> tuple[float, float, float, float]:
@@ -96,7 +108,7 @@ def quarantine_from(sample: Sample, err: BadInput) -> QuarantineRow:
 
 def build_cvfm_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[str, bytes]]]:
     """The images of a pair plus its correspondence field and quality statistics."""
-    row, members = build_members(sample, config)
+    row, members = build_members(sample, config, bool(config["store_images"]))
     spec = PRESETS[config["depth_format"]]
     depth = decode_depth(read_bytes(sample.extra["depth"]), sample.extra["depth"], spec,
                          tuple(config["source_sizes"]["depth"]))

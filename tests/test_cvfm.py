@@ -219,3 +219,52 @@ def test_accept_list_restricts_the_pairs(dressd_world, tmp_path):
     keys = {r["key"] for r in pq.read_table(tmp_path / "index.parquet").to_pylist()}
     assert keys == keep
     assert result.info["accept_list_unmatched"] == ["Nowhere_x"]
+
+
+def test_fields_only_build_matches_the_full_build(cvfm, dressd_world, tmp_path):
+    out, _ = cvfm
+    root = tmp_path / "world"
+    shutil.copytree(dressd_world, root)
+    truth = json.loads((root / "_synth" / "truth.json").read_text())
+    cam = truth["panoramas"][0]
+    pano = next((root / cam["city"] / "panorama").glob(f"*{cam['panoid']}*"))
+    pano.write_bytes(pano.read_bytes()[:5000])  # truncated: caught from the file, not by decoding it
+    fields_only = tmp_path / "fields"
+    run = subprocess.run([PIPELINE, "build-cvfm", "--root", str(root), "--out", str(fields_only), "--fields-only",
+                          "--workers", "1", "--no-progress", *[a for kv in CVFM_SMALL for a in ("--set", kv)]],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    quarantined = pq.read_table(fields_only / "quarantine.parquet").to_pylist()
+    assert [(q["key"], q["reason"]) for q in quarantined] == [(f"{cam['city']}_{cam['panoid']}", "truncated_file")]
+    full = {k: s for k, s in _samples(out)}
+    light = {k: s for k, s in _samples(fields_only)}
+    assert set(light) == set(full) - {quarantined[0]["key"]}
+    for key, s in light.items():
+        assert set(s) == {"json", "cvfm.npz"}
+        assert s["json"] == {**full[key]["json"], "shard": s["json"]["shard"]}
+        for name in ("sat_x_dpx", "sat_y_dpx", "valid"):
+            np.testing.assert_array_equal(s["cvfm.npz"][name], full[key]["cvfm.npz"][name])
+    manifest = json.loads((fields_only / "manifest.json").read_text())
+    assert set(manifest["fields"]) == {"json", "cvfm.npz"}
+    run = subprocess.run([PIPELINE, "verify", str(fields_only / "manifest.json")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    run = subprocess.run([PIPELINE, "inspect", str(fields_only / "manifest.json"), "--out", str(tmp_path / "x.png")],
+                         capture_output=True, text=True)
+    assert run.returncode == 1 and "fields-only CVFM build has no images" in run.stderr
+
+
+def test_cached_ray_field_equals_the_geometry_projection():
+    from pipeline.stages.cvfm import correspondence_field
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1, 40, (64, 128)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = np.nan
+    for yaw in (0.0, 0.7, -123.4):
+        sx, sy, dist, valid = correspondence_field(depth, (512, 256), (300.5, 310.25), 0.12, 640, 30.0, yaw)
+        x, y = depth_grid(64, 128, (512, 256))
+        ex, ey, ed = geometry.pano_to_sat(x, y, np.nan_to_num(depth), (512, 256), (300.5, 310.25), 0.12, yaw)
+        finite = np.isfinite(depth)
+        np.testing.assert_allclose(sx[finite], ex[finite], atol=2e-3)
+        np.testing.assert_allclose(sy[finite], ey[finite], atol=2e-3)
+        np.testing.assert_allclose(dist[finite], ed[finite], atol=1e-4)
+        assert not valid[~finite].any() and valid[finite].any()

@@ -13,11 +13,15 @@ def align_panorama(image: np.ndarray, yaw_deg: float, size_hw: tuple[int, int]):
 
     Returns the image and its remaining heading (the sub-column part of the yaw, degrees).
     """
-    width = image.shape[1]
-    shift = geometry.roll_columns_for_yaw(yaw_deg, width)
+    shift = geometry.roll_columns_for_yaw(yaw_deg, image.shape[1])
     if shift:
         image = np.roll(image, shift, axis=1)
-    residual = geometry.yaw_after_roll(yaw_deg, shift, width)
+    residual = residual_yaw(yaw_deg, image.shape[1])
     if image.shape[:2] != tuple(size_hw):
         image = cv2.resize(image, (size_hw[1], size_hw[0]), interpolation=cv2.INTER_AREA)
     return image, residual
+
+
+def residual_yaw(yaw_deg: float, width: int) -> float:
+    """Heading (deg) left in the aligned panorama after the whole-column roll of a ``width`` px source."""
+    return geometry.yaw_after_roll(yaw_deg, geometry.roll_columns_for_yaw(yaw_deg, width), width)

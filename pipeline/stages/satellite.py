@@ -11,12 +11,37 @@ from viewbridge import geometry
 
 
 @dataclass
-class SatelliteCrop:
-    image: np.ndarray
+class CropGeometry:
+    scale: float  # crop px per tile px
+    offset: float  # crop coordinate of the tile's left/top edge
     cam_x: float  # camera position in the crop (DATA_CONTRACT.md coordinates)
     cam_y: float
     gsd: float
+    size: int  # crop side (px)
     valid_box: tuple[float, float, float, float]  # x0, y0, x1, y1 of the area covered by the tile
+
+
+@dataclass
+class SatelliteCrop:
+    image: np.ndarray
+    geometry: CropGeometry
+
+
+def crop_geometry(tile_px: int, tile_gsd: float, cam_xy: tuple[float, float], size: int,
+                  gsd: float) -> CropGeometry:
+    """Where a square north-up tile of ``tile_px`` px lands in a ``size`` px crop at ``gsd`` m/px."""
+    scale, offset = geometry.centred_crop_transform(tile_px, tile_gsd, size, gsd)
+    lo, hi = max(offset, 0.0), min(scale * tile_px + offset, float(size))
+    return CropGeometry(scale, offset, scale * cam_xy[0] + offset, scale * cam_xy[1] + offset, gsd,
+                        size, (lo, lo, hi, hi))
+
+
+def warp_crop(tile: np.ndarray, geo: CropGeometry) -> np.ndarray:
+    """Resample ``tile`` into the crop ``geo`` describes (bilinear); black beyond the tile."""
+    # OpenCV addresses pixel centres at integer coordinates: x_cv = x - 0.5 on both sides.
+    shift = geo.offset + 0.5 * geo.scale - 0.5
+    matrix = np.float32([[geo.scale, 0, shift], [0, geo.scale, shift]])
+    return cv2.warpAffine(tile, matrix, (geo.size, geo.size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
 def gsd_crop(tile: np.ndarray, tile_gsd: float, cam_xy: tuple[float, float], size: int,
@@ -26,13 +51,5 @@ def gsd_crop(tile: np.ndarray, tile_gsd: float, cam_xy: tuple[float, float], siz
     Where the crop reaches beyond the tile it is padded with black and ``valid_box`` says where
     the tile's pixels are.
     """
-    src = tile.shape[1]
-    scale, offset = geometry.centred_crop_transform(src, tile_gsd, size, gsd)
-    # OpenCV addresses pixel centres at integer coordinates: x_cv = x - 0.5 on both sides.
-    shift = offset + 0.5 * scale - 0.5
-    matrix = np.float32([[scale, 0, shift], [0, scale, shift]])
-    image = cv2.warpAffine(tile, matrix, (size, size), flags=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_CONSTANT)
-    lo, hi = max(offset, 0.0), min(scale * src + offset, float(size))
-    return SatelliteCrop(image, scale * cam_xy[0] + offset, scale * cam_xy[1] + offset, gsd,
-                         (lo, lo, hi, hi))
+    geo = crop_geometry(tile.shape[1], tile_gsd, cam_xy, size, gsd)
+    return SatelliteCrop(warp_crop(tile, geo), geo)
