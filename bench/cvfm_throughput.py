@@ -1,9 +1,11 @@
 """build-cvfm throughput against its floor, in one run.
 
-The floor is the projection alone: one vectorised numpy expression per pair on pre-decoded depth
-maps. The job includes reading and decoding panorama, satellite tile and depth map, the images
-stage, encoding and writing shards. Usage:
-    .venv/bin/python bench/cvfm_throughput.py [--pairs 48] [--workers 1]
+The floor is the projection alone: one vectorised numpy expression per pair
+(``geometry.pano_to_sat`` on the depth grid, with the valid mask) on pre-decoded depth maps. The
+job (one Dask worker) includes reading and checking the pair's files, decoding the depth map,
+the field, its statistics, encoding and writing shards, index and manifest; it is measured with
+``--fields-only`` and with the images (decode, align, crop, re-encode). Usage:
+    .venv/bin/python bench/cvfm_throughput.py [--pairs 48] [--workers 1] [--shard-size 24]
 """
 
 from __future__ import annotations
@@ -13,40 +15,69 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.config import load_config
 from pipeline.depth import PRESETS, decode_depth
 from pipeline.jobs import prepare
 from pipeline.sources import read_source
-from pipeline.stages.cvfm import correspondence_field
+from pipeline.stages.cvfm import correspondence_field, depth_grid
 from pipeline.synth.dressd_layout import write_dressd_world
+from viewbridge import geometry
+
+
+def floor_projection(depth: np.ndarray, pano_wh: tuple[int, int], size: int, gsd: float, max_m: float):
+    """The projection as one vectorised expression (no caching of anything between pairs)."""
+    x, y = depth_grid(*depth.shape, pano_wh)
+    sx, sy, dist = geometry.pano_to_sat(x, y, np.nan_to_num(depth), pano_wh, (size / 2, size / 2), gsd)
+    return np.isfinite(depth) & (dist <= max_m) & (sx >= 0) & (sx < size) & (sy >= 0) & (sy < size)
+
+
+def per_second(n: int, fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return n / (time.perf_counter() - start)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--pairs", type=int, default=48)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--shard-size", type=int, default=24)
     ap.add_argument("--work", default="/tmp/vb-bench-cvfm")
     args = ap.parse_args()
     work = Path(args.work)
     world = work / "world"
     if not (world / "_synth" / "truth.json").exists():
         write_dressd_world(world, panoramas=args.pairs, seed=0, workers=2)
-    config = load_config("cvfm", overrides=("shard_size=8",))
+    config = load_config("cvfm")
     source = read_source("cvfm", str(world), config)
     depths = [decode_depth(Path(s.extra["depth"]).read_bytes(), s.extra["depth"], PRESETS["dressd"], (256, 512))
               for s in source.samples]
+    pano_wh = (config["pano"]["width"], config["pano"]["height"])
     size, gsd = config["sat"]["size"], config["sat"]["gsd"]
-    start = time.perf_counter()
-    for d in depths:
-        correspondence_field(d, (config["pano"]["width"], config["pano"]["height"]), (size / 2, size / 2), gsd,
-                             size, config["max_distance_m"])
-    floor = len(depths) / (time.perf_counter() - start)
-    shutil.rmtree(work / "out", ignore_errors=True)
-    result = prepare(source, config, work / "out", workers=args.workers, progress=False)
-    job = result.counts["written"] / result.seconds
-    print(f"pairs: {len(depths)}; floor (projection only, pre-decoded): {floor:.1f} pairs/s")
-    print(f"build-cvfm job, {args.workers} worker(s): {job:.1f} pairs/s ({job / floor:.3f} of the floor)")
+    max_m = config["max_distance_m"]
 
+    def floor() -> float:
+        return per_second(len(depths), lambda: [floor_projection(d, pano_wh, size, gsd, max_m) for d in depths])
+
+    floors, figures = [floor()], {}
+    for mode in ("fields-only", "with images"):  # the floor is measured around each job (shared, noisy machine)
+        overrides = (f"shard_size={args.shard_size}", *(("store_images=false",) if mode == "fields-only" else ()))
+        job_config = load_config("cvfm", overrides=overrides)
+        shutil.rmtree(work / "out", ignore_errors=True)
+        result = prepare(read_source("cvfm", str(world), job_config), job_config, work / "out",
+                         workers=args.workers, progress=False)
+        figures[mode] = result.counts["written"] / result.seconds
+        floors.append(floor())
+    cached = per_second(len(depths), lambda: [correspondence_field(d, pano_wh, (size / 2, size / 2), gsd, size, max_m)
+                                              for d in depths])
+    ref = float(np.median(floors))
+    print(f"pairs: {len(depths)}; floor (one-expression projection, pre-decoded): median {ref:.1f} pairs/s "
+          f"of {', '.join(f'{f:.1f}' for f in floors)}")
+    print(f"the job's projection alone (ray table cached per grid): {cached:.1f} pairs/s")
+    for mode, rate in figures.items():
+        print(f"build-cvfm {mode}, {args.workers} worker(s): {rate:.1f} pairs/s ({rate / ref:.3f} of the floor)")
 
 
 if __name__ == "__main__":
