@@ -5,7 +5,7 @@ The floor is the projection alone: one vectorised numpy expression per pair
 job (one Dask worker) includes reading and checking the pair's files, decoding the depth map,
 the field, its statistics, encoding and writing shards, index and manifest; it is measured with
 ``--fields-only`` and with the images (decode, align, crop, re-encode). Usage:
-    .venv/bin/python bench/cvfm_throughput.py [--pairs 48] [--workers 1] [--shard-size 24]
+    .venv/bin/python bench/cvfm_throughput.py [--pairs 192] [--workers 1] [--shard-size 500]
 """
 
 from __future__ import annotations
@@ -41,12 +41,12 @@ def per_second(n: int, fn) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--pairs", type=int, default=48)
+    ap.add_argument("--pairs", type=int, default=192, help="synthetic pairs (about 8 per split group)")
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--shard-size", type=int, default=24)
-    ap.add_argument("--work", default="/tmp/vb-bench-cvfm")
+    ap.add_argument("--work", default=None, help="default /tmp/vb-bench-cvfm-<pairs>")
+    ap.add_argument("--shard-size", type=int, default=500)
     args = ap.parse_args()
-    work = Path(args.work)
+    work = Path(args.work or f"/tmp/vb-bench-cvfm-{args.pairs}")
     world = work / "world"
     if not (world / "_synth" / "truth.json").exists():
         write_dressd_world(world, panoramas=args.pairs, seed=0, workers=2)
