@@ -245,23 +245,34 @@ def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -
         click.echo(f"csv: {out_csv}")
 
 
+def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tuple[str, ...]:
+    """``--set`` overrides plus those that ``--dinov2 PATH`` stands for."""
+    if not dinov2_path:
+        return overrides
+    return (*overrides, "backbone.source=online", f"backbone.weights={dinov2_path}")
+
+
 @main.command("train")
 @click.option("--manifest", required=True, help="Prepared dataset with cached DINOv2 features.")
 @click.option("--split", default="same_area/train", show_default=True)
 @click.option("--config", "config_path", default=None, help="Training YAML (default configs/train/vigor.yaml).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="e.g. --set train.epochs=5")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder (resumes from last.pt).")
-def train_cmd(manifest, split, config_path, overrides, out) -> None:
+@click.option("--dinov2", "dinov2_path", default=None,
+              help="Online backbone: compute DINOv2 tokens from the streamed images with this local folder "
+                   "(default: the dataset's cached tokens).")
+def train_cmd(manifest, split, config_path, overrides, out, dinov2_path) -> None:
     """Train ViewBridge from streamed shards (DDP under torchrun; exact resume from OUT/last.pt)."""
     from pipeline.config import ConfigError
+    from pipeline.models import ModelError
     from pipeline.stream import StreamError
     from pipeline.training import run_train, train_config
     from viewbridge.train import CheckpointError
 
     try:
-        cfg = train_config(config_path, overrides)
+        cfg = train_config(config_path, online_backbone(overrides, dinov2_path))
         metrics = run_train(manifest, split, cfg, out, log=click.echo)
-    except (ConfigError, StreamError, CheckpointError) as err:
+    except (ConfigError, StreamError, CheckpointError, ModelError) as err:
         raise click.ClickException(str(err)) from None
     click.echo(f"train: done -> {out}/last.pt, log {out}/train_log.csv, plot {out}/loss.png {metrics}")
 
@@ -277,17 +288,20 @@ def train_cmd(manifest, split, config_path, overrides, out) -> None:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
 @click.option("--out-csv", default=None, help="split,orientation,ransac,n,loc_mean_m,loc_median_m,...")
 @click.option("--out", "out_dir", default=None, help="Folder for per-sample results and a picture.")
+@click.option("--dinov2", "dinov2_path", default=None,
+              help="Online backbone (as the model was trained): DINOv2 folder run on the streamed images.")
 def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, overrides, out_csv,
-                 out_dir) -> None:
+                 out_dir, dinov2_path) -> None:
     """Localization errors (metres, degrees), mean and median, in the layout of the paper's tables."""
     import csv
 
     from pipeline.config import ConfigError
+    from pipeline.models import ModelError
     from pipeline.stream import StreamError
     from pipeline.training import format_results, plot_samples, run_evaluate, train_config
 
     try:
-        cfg = train_config(config_path, overrides)
+        cfg = train_config(config_path, online_backbone(overrides, dinov2_path))
         rows = []
         for sp in split:
             for ori in orientation:
@@ -296,7 +310,7 @@ def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, 
                     rows.append(summary)
                     if out_dir and not rows[:-1]:
                         plot_samples(records, manifest, f"{out_dir}/samples.png")
-    except (ConfigError, StreamError, KeyError) as err:
+    except (ConfigError, StreamError, KeyError, ModelError) as err:
         raise click.ClickException(str(err)) from None
     click.echo(format_results(rows))
     if out_csv:

@@ -10,6 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from pipeline import models
 from pipeline.config import load_config
 from pipeline.stream import StreamError, open_stream
 from viewbridge.evaluate import evaluate_loader, summarize
@@ -31,32 +32,55 @@ def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, 
                        decode_threads=s["decode_threads"])
 
 
-def check_inputs(manifest: dict, split: str, fields=FIELDS) -> tuple[str, ...]:
-    """The fields to stream; clear errors before any work when the dataset lacks what is needed."""
+def check_inputs(manifest: dict, split: str, cfg: dict, fields=FIELDS) -> tuple[str, ...]:
+    """The fields to stream; clear errors before any work when the dataset or backbone is lacking."""
     if split not in manifest["splits"]:
         raise StreamError(f"no split {split!r}; available: {', '.join(sorted(manifest['splits']))}")
-    missing = [f for f in ("grd_dino.npy", "sat_dino.npy") if f not in manifest["fields"]]
-    if missing:
-        raise StreamError(f"the dataset has no cached DINOv2 features ({', '.join(missing)}); run "
-                          "`pipeline prepare ... --stages dinov2 --dinov2 PATH` first")
+    source = cfg["backbone"]["source"]
+    if source == "online":
+        if not cfg["backbone"]["weights"]:
+            raise StreamError("backbone.source=online needs a DINOv2 folder (--dinov2 PATH)")
+        models.check_dinov2(cfg["backbone"]["weights"])
+        fields = tuple({"grd_dino": "pano", "sat_dino": "sat"}.get(f, f) for f in fields)
+    elif source != "cached":
+        raise StreamError(f"backbone.source={source!r}: expected 'cached' or 'online'")
+    else:
+        missing = [f for f in ("grd_dino.npy", "sat_dino.npy") if f not in manifest["fields"]]
+        if missing:
+            raise StreamError(f"the dataset has no cached DINOv2 features ({', '.join(missing)}); run "
+                              "`pipeline prepare ... --stages dinov2 --dinov2 PATH` first, or train with "
+                              "an online backbone (--dinov2 PATH)")
     return tuple(f for f in fields if f != "height" or "height.npy" in manifest["fields"])
+
+
+def _inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, orientation=None):
+    """The stream the model reads: cached tokens, or images turned into tokens by the online backbone."""
+    loader = _stream(manifest, split, cfg, shuffle, fields, orientation)
+    if cfg["backbone"]["source"] != "online":
+        return loader
+    from pipeline.online_backbone import OnlineFeatures
+
+    return OnlineFeatures(loader, cfg["backbone"], "cuda" if torch.cuda.is_available() else "cpu")
 
 
 def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> dict:
     from pipeline.manifest import load_manifest
 
-    fields = check_inputs(load_manifest(manifest_url), split)
-    loader = _stream(manifest_url, split, cfg, shuffle=True, fields=fields)
+    fields = check_inputs(load_manifest(manifest_url), split, cfg)
+    loader = _inputs(manifest_url, split, cfg, True, fields)
     model_cfg = dict(cfg["model"])
     if model_cfg["feature_dim"] == "auto":
-        first = next(iter(_stream(manifest_url, split, cfg, shuffle=False, fields=("grd_dino", "meta"))))
-        model_cfg["feature_dim"] = int(first["grd_dino"].shape[-1])
+        if cfg["backbone"]["source"] == "online":
+            model_cfg["feature_dim"] = loader.feature_dim
+        else:
+            first = next(iter(_stream(manifest_url, split, cfg, shuffle=False, fields=("grd_dino", "meta"))))
+            model_cfg["feature_dim"] = int(first["grd_dino"].shape[-1])
     tc = TrainConfig(**cfg["train"], model=ModelConfig(**model_cfg),
                      known_orientation=cfg["stream"]["orientation"] == "known")
     val_split = cfg["stream"]["val_split"]
     if val_split == "auto":
         val_split = split.replace("/train", "/val")
-    val = _stream(manifest_url, val_split, cfg, shuffle=False, fields=fields) if val_split != split else None
+    val = _inputs(manifest_url, val_split, cfg, False, fields) if val_split != split else None
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "config.json").write_text(json.dumps({"manifest": manifest_url, "split": split, **cfg},
                                                       indent=1))
@@ -69,8 +93,8 @@ def run_evaluate(manifest_url: str, split: str, checkpoint: str, orientation: st
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model, _ = load_model(checkpoint, device)
-    fields = check_inputs(load_manifest(manifest_url), split, ("grd_dino", "sat_dino", "meta"))
-    loader = _stream(manifest_url, split, cfg, shuffle=False, fields=fields, orientation=orientation)
+    fields = check_inputs(load_manifest(manifest_url), split, cfg, ("grd_dino", "sat_dino", "meta"))
+    loader = _inputs(manifest_url, split, cfg, False, fields, orientation)
     records = evaluate_loader(model, loader, device, use_ransac=ransac, known_orientation=orientation == "known")
     summary = {"split": split, "orientation": orientation, "ransac": ransac, **summarize(records)}
     if out_dir:

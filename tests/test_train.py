@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pipeline.stream import StreamError
+from pipeline.stream import StreamError, open_stream
 from pipeline.training import run_train, train_config
 from tests.conftest import model_config, run_prepare
 from viewbridge.train import CheckpointError
@@ -55,13 +55,48 @@ def test_checkpoint_from_another_config_is_refused(featured, tmp_path):
                   tmp_path, log=lambda *_: None)
 
 
-def test_missing_features_and_split_are_clear_errors(vigor_world, tmp_path):
-    images_only = tmp_path / "images"
-    run_prepare(vigor_world, images_only)
+def test_missing_features_and_split_are_clear_errors(small_dataset, tmp_path):
+    images_only = small_dataset
     with pytest.raises(StreamError, match="no cached DINOv2 features"):
         run_train(str(images_only / "manifest.json"), "same_area/train", train_config(TINY, ()), tmp_path / "r")
     with pytest.raises(StreamError, match="no split 'same_area/trian'"):
         run_train(str(images_only / "manifest.json"), "same_area/trian", train_config(TINY, ()), tmp_path / "r")
+    with pytest.raises(StreamError, match="needs a DINOv2 folder"):
+        run_train(str(images_only / "manifest.json"), "same_area/train",
+                  train_config(TINY, ("backbone.source=online",)), tmp_path / "r")
+
+
+def test_online_backbone_gives_the_cached_tokens(featured, tiny_models):
+    """The online path (DINOv2 on the streamed images) feeds the model what `prepare` cached."""
+    from pipeline.online_backbone import OnlineFeatures
+    from pipeline.stages.features import cosine
+
+    manifest = str(featured / "manifest.json")
+    cfg = train_config(TINY, ("stream.batch_size=8", f"backbone.weights={tiny_models['dinov2']}",
+                              "backbone.pano_input=[126,252]", "backbone.sat_input=[126,126]"))
+    cached = next(iter(open_stream(manifest, "same_area/train", fields=("grd_dino", "sat_dino", "meta"),
+                                   batch_size=8, shuffle=False)))
+    online = next(iter(OnlineFeatures(open_stream(manifest, "same_area/train", fields=("pano", "sat", "meta"),
+                                                  batch_size=8, shuffle=False), cfg["backbone"], "cpu")))
+    assert online["key"] == cached["key"]
+    for member in ("grd_dino", "sat_dino"):
+        assert online[member].shape == cached[member].shape
+        cos = cosine(online[member].numpy(), cached[member].float().numpy())
+        assert cos.mean() > 0.98 and cos.min() > 0.8, (member, cos.mean(), cos.min())
+
+
+def test_train_with_the_online_backbone(small_dataset, tiny_models, tmp_path):
+    images_only = small_dataset
+    run = subprocess.run([PIPELINE, "train", "--manifest", str(images_only / "manifest.json"), "--config", TINY,
+                          "--dinov2", tiny_models["dinov2"], "--set", "train.max_steps=2",
+                          "--set", "backbone.pano_input=[126,252]", "--set", "backbone.sat_input=[126,126]",
+                          "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    assert len(list(csv.DictReader(open(tmp_path / "run" / "train_log.csv")))) == 2
+    run = subprocess.run([PIPELINE, "train", "--manifest", str(images_only / "manifest.json"), "--config", TINY,
+                          "--dinov2", str(tmp_path / "nowhere"), "--out", str(tmp_path / "run2")],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 1 and "nowhere" in run.stderr and "DINOv2 weights folder" in run.stderr
 
 
 def test_cli_train_then_evaluate(featured, tmp_path):

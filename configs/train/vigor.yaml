@@ -42,3 +42,9 @@ stream:
   orientation: known       # known | unknown | 20 | 30
   shuffle_buffer: 256
   val_split: auto          # <protocol>/val for a <protocol>/train split
+backbone:
+  source: cached           # cached: the dataset's grd_dino / sat_dino tokens | online: DINOv2 on the streamed images
+  weights: null            # online: local DINOv2 folder (--dinov2 PATH)
+  pano_input: [714, 1428]  # online: [h, w] fed to the backbone (as `prepare`'s dinov2 section)
+  sat_input: [630, 630]
+  normalize: none          # none | imagenet

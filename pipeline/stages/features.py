@@ -30,11 +30,30 @@ def to_model_input(images_bgr: list[np.ndarray], size_hw: tuple[int, int], norma
 @torch.inference_mode()
 def patch_tokens(model, pixels: torch.Tensor, device: str, dtype: str) -> np.ndarray:
     """Last-layer normalised patch tokens (B, h, w, C) as float32; CLS and registers dropped."""
+    return token_map(model, pixels.to(device=device, dtype=getattr(torch, dtype))).float().cpu().numpy()
+
+
+def token_map(model, pixels: torch.Tensor) -> torch.Tensor:
+    """(B, h, w, C) last-layer patch tokens of (B, 3, H, W) pixels on the model's device."""
     h, w = pixels.shape[-2] // PATCH, pixels.shape[-1] // PATCH
-    out = model(pixel_values=pixels.to(device=device, dtype=getattr(torch, dtype))).last_hidden_state
+    out = model(pixel_values=pixels).last_hidden_state
     skip = 1 + int(getattr(model.config, "num_register_tokens", 0) or 0)
-    tokens = out[:, skip:, :].float().cpu().numpy()
-    return tokens.reshape(tokens.shape[0], h, w, tokens.shape[-1])
+    return out[:, skip:, :].reshape(out.shape[0], h, w, out.shape[-1])
+
+
+def tensor_input(images_rgb: torch.Tensor, size_hw: tuple[int, int], normalize: str) -> torch.Tensor:
+    """:func:`to_model_input` for a uint8 (B, H, W, 3) RGB batch already on its device (antialiased
+    bilinear resize instead of OpenCV's area filter)."""
+    x = images_rgb.permute(0, 3, 1, 2).float() / 255.0
+    if tuple(x.shape[-2:]) != tuple(size_hw):
+        x = torch.nn.functional.interpolate(x, size=tuple(size_hw), mode="bilinear", antialias=True,
+                                            align_corners=False)
+    if normalize == "imagenet":
+        mean, std = (torch.tensor(v, device=x.device).view(1, 3, 1, 1) for v in (IMAGENET_MEAN, IMAGENET_STD))
+        x = (x - mean) / std
+    elif normalize != "none":
+        raise ValueError(f"normalize={normalize!r}: expected 'none' or 'imagenet'")
+    return x
 
 
 def encode_tokens(tokens: np.ndarray, dtype: str) -> dict[str, np.ndarray]:
