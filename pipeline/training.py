@@ -80,7 +80,7 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
     val_split = cfg["stream"]["val_split"]
     if val_split == "auto":
         val_split = split.replace("/train", "/val")
-    val = _inputs(manifest_url, val_split, cfg, False, fields) if val_split != split else None
+    val = _inputs(manifest_url, val_split, cfg, False, fields) if val_split not in (split, "none") else None
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "config.json").write_text(json.dumps({"manifest": manifest_url, "split": split, **cfg},
                                                       indent=1))

@@ -41,7 +41,7 @@ stream:
   decode_threads: 1
   orientation: known       # known | unknown | 20 | 30
   shuffle_buffer: 256
-  val_split: auto          # <protocol>/val for a <protocol>/train split
+  val_split: auto          # <protocol>/val for a <protocol>/train split | a split name | none
 backbone:
   source: cached           # cached: the dataset's grd_dino / sat_dino tokens | online: DINOv2 on the streamed images
   weights: null            # online: local DINOv2 folder (--dinov2 PATH)
