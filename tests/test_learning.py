@@ -5,6 +5,8 @@ Measured here: 11.96 m against 14.06 m for the crop centre (0.85) after 1200 ste
 2 cores). The issue asks for below half of the crop centre; that is not reached yet (issue notes).
 """
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -15,7 +17,7 @@ from pipeline.training import run_evaluate, run_train, train_config
 from tests.conftest import model_config
 
 pytestmark = pytest.mark.slow
-QUICK = "configs/train/quick.yaml"
+QUICK = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "quick.yaml")
 WORLD = ("pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3", "shard_size=16",
          "dinov2.pano_input=[252,504]", "dinov2.sat_input=[252,252]")
 
