@@ -349,13 +349,29 @@ def roll_views(sample: dict, meta: dict, rng: np.random.Generator, limit: float)
     return float(geometry.wrap_degrees(float(meta["yaw"]) - shift / units * 360.0))
 
 
+def stacked(arrays: list[np.ndarray]) -> torch.Tensor:
+    """One (B, ...) tensor of same-shaped arrays, copied once.
+
+    Inside a DataLoader worker it is written straight into shared memory (as ``default_collate``
+    allocates it), so handing the batch to the main process copies nothing more; a plain tensor
+    would be copied again into shared memory on its way out.
+    """
+    shape, dtype = (len(arrays), *arrays[0].shape), arrays[0].dtype
+    if get_worker_info() is None:
+        return torch.from_numpy(np.stack(arrays))
+    storage = torch.UntypedStorage._new_shared(int(np.prod(shape)) * dtype.itemsize)
+    out = torch.empty(0, dtype=torch.from_numpy(np.empty(0, dtype)).dtype).set_(storage).view(shape)
+    np.stack(arrays, out=out.numpy())
+    return out
+
+
 def image_tensor(images: list[np.ndarray]) -> torch.Tensor:
-    """RGB uint8 HWC images -> one channels-last (B, H, W, 3) uint8 tensor (a plain copy).
+    """RGB uint8 HWC images -> one channels-last (B, H, W, 3) uint8 tensor.
 
     Images stay uint8 and channels-last, features float16: the least to copy between processes
     and to the GPU; the model permutes and converts on its own device.
     """
-    return torch.from_numpy(np.stack(images))
+    return stacked(images)
 
 
 def collate(samples: list[dict]) -> dict:
@@ -366,7 +382,7 @@ def collate(samples: list[dict]) -> dict:
             batch[f] = image_tensor([s[f] for s in samples])
     for f in ("grd_dino", "sat_dino", "height"):  # float16 as stored: half the bytes to move
         if f in samples[0]:
-            batch[f] = torch.from_numpy(np.stack([s[f] for s in samples]).astype(np.float16, copy=False))
+            batch[f] = stacked([np.asarray(s[f], np.float16) for s in samples])
     if "height_layer" in samples[0]:
         layers = np.stack([s["height_layer"] for s in samples]).astype(np.int64)
         batch["height_layer"] = torch.from_numpy(layers)

@@ -48,6 +48,22 @@ def test_exactly_once_and_equal_batches(dataset, world, workers):
     assert pads < world and len(real) + pads == world * -(-len(expected) // world)
 
 
+def test_worker_batches_hold_the_same_pixels_as_in_process_ones(dataset):
+    """Batches built in DataLoader workers (written straight into shared memory) equal in-process ones."""
+    def by_key(workers):
+        out = {}
+        for b in open_stream(str(dataset / "manifest.json"), "same_area/train", fields=("pano", "sat", "meta"),
+                             batch_size=3, num_workers=workers, shuffle=False):
+            for i, key in enumerate(b["key"]):
+                out[key] = (b["pano"][i].clone(), b["sat"][i].clone(), b["t"][i].clone())
+        return out
+
+    ref, got = by_key(0), by_key(2)
+    assert ref.keys() == got.keys()
+    for key, (pano, sat, t) in ref.items():
+        assert got[key][0].equal(pano) and got[key][1].equal(sat) and got[key][2].equal(t), key
+
+
 def test_drop_policy_leaves_out_less_than_world(dataset):
     expected = _split_keys(dataset)
     per_rank = _epoch(dataset, 3, 0, even="drop")
