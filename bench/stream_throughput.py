@@ -43,16 +43,29 @@ def free_port() -> int:
 ALL_CORES = sorted(os.sched_getaffinity(0))
 
 
-def rate(make_loader, workers: int, passes: int = 3) -> float:
-    """Samples/s; 0 workers (one process, one thread) runs pinned to one core, else on all cores."""
+def rate(make_loader, workers: int, passes: int = 3) -> tuple[float, float]:
+    """(samples/s over whole passes, samples/s after each pass's first batch).
+
+    0 workers (one process, one thread) runs pinned to one core, else on all cores. The second
+    figure leaves out the start of each pass (DataLoader workers forking, the first shard opening),
+    which an epoch of a real dataset pays once per tens of thousands of samples.
+    """
     os.sched_setaffinity(0, ALL_CORES[:1] if workers == 0 else ALL_CORES)
     for _ in make_loader():  # warm-up: page cache, worker start-up
         pass
-    n, start = 0, time.perf_counter()
+    n = steady_n = 0
+    steady_s = 0.0
+    start = time.perf_counter()
     for _ in range(passes):
+        first = None
         for b in make_loader():
             n += len(b["key"])
-    value = n / (time.perf_counter() - start)
+            if first is None:
+                first = time.perf_counter()
+            else:
+                steady_n += len(b["key"])
+        steady_s += time.perf_counter() - first
+    value = n / (time.perf_counter() - start), steady_n / steady_s
     os.sched_setaffinity(0, ALL_CORES)
     return value
 
@@ -145,9 +158,10 @@ def main() -> None:
     for workers in (0, 2):
         results[("raw", "raw-file baseline", workers)] = rate(functools.partial(
             raw_loader, str(world), batch_size=BATCH, num_workers=workers), workers, passes=1)
-    print(f"{'sat codec':<9} {'loader':<32} {'cores':>5} {'samples/s':>10}")
+    print(f"{'sat codec':<9} {'loader':<32} {'cores':>5} {'samples/s':>10} {'steady':>8}")
     for (codec, name, workers), value in results.items():
-        print(f"{codec:<9} {name:<32} {max(workers, 1):>5} {value:10.1f}")
+        whole, steady = value if isinstance(value, tuple) else (value, float("nan"))
+        print(f"{codec:<9} {name:<32} {max(workers, 1):>5} {whole:10.1f} {steady:8.1f}")
 
 
 if __name__ == "__main__":
