@@ -1,7 +1,7 @@
 """The online backbone: DINOv2 tokens computed from each streamed batch's images during training.
 
 The cached features (``pipeline prepare --stages dinov2``) are the default and far cheaper; the
-online path serves backbones not cached yet and checks that both give the same model inputs.
+online path serves backbones not cached yet (tests check that both feed the model the same tokens).
 """
 
 from __future__ import annotations
