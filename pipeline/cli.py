@@ -109,7 +109,7 @@ def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_
               help="Keep only these pairs: one key (<City>_<panoid>) or panorama file name a line.")
 @click.option("--fields-only", is_flag=True,
               help="Store fields and geometry without the images (the images' files are still checked); "
-                   "several times faster. `inspect` then has no pictures to draw on.")
+                   "about 2.3x faster (BENCHMARKS.md). `inspect` then has no pictures to draw on.")
 @click.option("--workers", default=2, show_default=True)
 @click.option("--scheduler", default=None)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
