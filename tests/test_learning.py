@@ -1,7 +1,7 @@
 """Training learns: a small configuration, trained on CPU through the real stream, localizes
 held-out panoramas better than predicting the crop centre.
 
-Measured here: 11.96 m against 14.06 m for the crop centre (0.85) after 1200 steps (2.5 min on
+Measured here: 10.41 m against 14.06 m for the crop centre (0.74) after 1200 steps (2.5 min on
 2 cores). The issue asks for below half of the crop centre; that is not reached yet (issue notes).
 """
 
@@ -40,4 +40,4 @@ def test_quick_config_beats_the_crop_centre_on_held_out_panoramas(featured_world
     run_train(manifest, "same_area/train", cfg, tmp_path, log=lambda *_: None)
     summary, _ = run_evaluate(manifest, "same_area/test", str(tmp_path / "last.pt"), "known", False, cfg, None)
     assert summary["n"] >= 90
-    assert summary["loc_mean_m"] < 0.92 * summary["centre_mean_m"], summary
+    assert summary["loc_mean_m"] < 0.85 * summary["centre_mean_m"], summary
