@@ -18,13 +18,18 @@ def to_model_input(images_bgr: list[np.ndarray], size_hw: tuple[int, int], norma
     for img in images_bgr:
         if img.shape[:2] != tuple(size_hw):
             img = cv2.resize(img, (size_hw[1], size_hw[0]), interpolation=interpolation)
-        x = img[..., ::-1].astype(np.float32) / 255.0
-        if normalize == "imagenet":
-            x = (x - IMAGENET_MEAN) / IMAGENET_STD
-        elif normalize != "none":
-            raise ValueError(f"normalize={normalize!r}: expected 'none' or 'imagenet'")
-        batch.append(x.transpose(2, 0, 1))
-    return torch.from_numpy(np.ascontiguousarray(np.stack(batch)))
+        batch.append((img[..., ::-1].astype(np.float32) / 255.0).transpose(2, 0, 1))
+    return normalised(torch.from_numpy(np.ascontiguousarray(np.stack(batch))), normalize)
+
+
+def normalised(pixels: torch.Tensor, normalize: str) -> torch.Tensor:
+    """(B, 3, H, W) RGB in [0, 1], as is ('none') or with ImageNet's mean and std ('imagenet')."""
+    if normalize == "none":
+        return pixels
+    if normalize != "imagenet":
+        raise ValueError(f"normalize={normalize!r}: expected 'none' or 'imagenet'")
+    mean, std = (torch.tensor(v, device=pixels.device).view(1, 3, 1, 1) for v in (IMAGENET_MEAN, IMAGENET_STD))
+    return (pixels - mean) / std
 
 
 @torch.inference_mode()
@@ -48,12 +53,7 @@ def tensor_input(images_rgb: torch.Tensor, size_hw: tuple[int, int], normalize: 
     if tuple(x.shape[-2:]) != tuple(size_hw):
         x = torch.nn.functional.interpolate(x, size=tuple(size_hw), mode="bilinear", antialias=True,
                                             align_corners=False)
-    if normalize == "imagenet":
-        mean, std = (torch.tensor(v, device=x.device).view(1, 3, 1, 1) for v in (IMAGENET_MEAN, IMAGENET_STD))
-        x = (x - mean) / std
-    elif normalize != "none":
-        raise ValueError(f"normalize={normalize!r}: expected 'none' or 'imagenet'")
-    return x
+    return normalised(x, normalize)
 
 
 def encode_tokens(tokens: np.ndarray, dtype: str) -> dict[str, np.ndarray]:
