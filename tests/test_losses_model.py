@@ -117,3 +117,31 @@ def test_ablation_switches_build_and_run(flags):
     out = ViewBridge(cfg)(torch.randn(1, 6, 12, 8), torch.randn(1, 7, 7, 8), torch.tensor([0.3]),
                           torch.tensor([256]))
     assert torch.isfinite(out["t"]).all()
+
+
+@pytest.mark.parametrize("yaw", [0.0, 37.0, -150.0])
+def test_satellite_jitter_keeps_every_ground_point_on_the_same_crop_point(yaw):
+    """Jittered labels: a ground point maps to the same crop point, now relative to the moved grid."""
+    from viewbridge.train import jitter_satellite
+
+    r, t = _pose(yaw, (4.0, -7.0))
+    moved = jitter_satellite({"R": r.repeat(5, 1, 1), "t": t.repeat(5, 1)}, 10.0, torch.Generator().manual_seed(0))
+    shift = moved["sat_shift"]
+    assert shift.abs().max() <= 10.0 and shift.abs().max() > 1.0
+    q = torch.randn(5, 20, 2) * 20
+    on_crop = torch.einsum("bji,bkj->bki", r.repeat(5, 1, 1), q - t[:, None])
+    on_moved_grid = torch.einsum("bji,bkj->bki", moved["R"], q - moved["t"][:, None])
+    assert torch.allclose(on_moved_grid + shift[:, None], on_crop, atol=1e-4)
+
+
+def test_satellite_bev_on_a_grid_moved_by_whole_cells_equals_the_neighbouring_cells():
+    torch.manual_seed(0)
+    model = ViewBridge(TINY).eval()
+    n, spacing = TINY.bev_n, TINY.extent_m / (TINY.bev_n - 1)
+    tokens = torch.randn(1, 12, 12, TINY.feature_dim)
+    gsd, size = torch.tensor([0.5]), torch.tensor([200])
+    with torch.no_grad():
+        centred = model.satellite(tokens, gsd, size).view(n, n, -1)
+        moved = model.satellite(tokens, gsd, size, torch.tensor([[2 * spacing, -spacing]])).view(n, n, -1)
+    # two cells east and one south: row + 1, column + 2 (row 0 is north)
+    assert torch.allclose(moved[:-1, :-2], centred[1:, 2:], atol=1e-5)

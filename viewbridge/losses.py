@@ -30,8 +30,11 @@ def _sample_cells(b: int, n2: int, count: int, generator, device) -> torch.Tenso
 
 
 def matching_loss(s_orig, grid_m, r, t, n: int, extent_m: float, samples: int = 1024,
-                  generator: torch.Generator | None = None):
-    """Bidirectional InfoNCE on the raw similarity; also returns the ground->satellite pairs."""
+                  generator: torch.Generator | None = None, sat_valid: torch.Tensor | None = None):
+    """Bidirectional InfoNCE on the raw similarity; also returns the ground->satellite pairs.
+
+    ``sat_valid`` (B, N*N): satellite cells that lie on the crop (a jittered grid can leave it);
+    pairs with any other satellite cell are left out."""
     b, n2, _ = s_orig.shape
     gi = _sample_cells(b, n2, samples, generator, s_orig.device)
     q = grid_m[gi]
@@ -44,6 +47,8 @@ def matching_loss(s_orig, grid_m, r, t, n: int, extent_m: float, samples: int = 
     gj, ok2 = cell_index(q_true, n, extent_m)
     logq = F.log_softmax(s_orig, dim=1)
     s2g = -torch.gather(torch.gather(logq, 2, si[:, None].expand(-1, n2, -1)), 1, gj[:, None])[:, 0]
+    if sat_valid is not None:
+        ok, ok2 = ok & torch.gather(sat_valid, 1, sj), ok2 & torch.gather(sat_valid, 1, si)
     loss = 0.5 * (_masked_mean(g2s, ok) + _masked_mean(s2g, ok2))
     return loss, (gi, p_true, ok)
 
@@ -52,9 +57,14 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp_min(1)
 
 
-def height_loss(grd_height, height_map, pairs, gsd, sat_size, k: float = 100.0) -> torch.Tensor:
-    """|predicted ground-BEV surface height - pseudo-height at the true satellite point| / K."""
+def height_loss(grd_height, height_map, pairs, gsd, sat_size, k: float = 100.0,
+                sat_shift_m: torch.Tensor | None = None) -> torch.Tensor:
+    """|predicted ground-BEV surface height - pseudo-height at the true satellite point| / K.
+
+    ``sat_shift_m`` (B, 2): the satellite grid's centre relative to the crop centre."""
     gi, p_true, ok = pairs
+    if sat_shift_m is not None:
+        p_true = p_true + sat_shift_m[:, None]
     extent = (gsd * sat_size)[:, None]
     x = 0.5 + p_true[..., 0] / extent
     y = 0.5 - p_true[..., 1] / extent

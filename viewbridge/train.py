@@ -38,6 +38,7 @@ class TrainConfig:
     max_steps: int | None = None  # stop (and checkpoint) after this many steps in total
     checkpoint_every: int = 0  # steps; 0: at the end of every epoch only
     known_orientation: bool = False  # the heading is given: the pose solver fits translation only
+    sat_jitter_m: float = 0.0  # centre the satellite grid up to this far from the crop centre (augmentation)
     model: ModelConfig = field(default_factory=ModelConfig)
 
 
@@ -54,16 +55,29 @@ def losses(model, out: dict, batch: dict, cfg: TrainConfig, generator) -> dict:
     core = model.module if hasattr(model, "module") else model
     r, t = batch["R"], batch["t"]
     vce = vce_loss(out["R"], out["t"], r, t, cfg.vce_points, cfg.vce_extent_m, generator)
+    shift = batch.get("sat_shift")
+    on_crop = None
+    if shift is not None:
+        half = (batch["gsd"] * batch["sat_size"])[:, None, None] / 2
+        on_crop = ((core.grid_m[None] + shift[:, None]).abs() <= half).all(-1)
     match, pairs = matching_loss(out["s_orig"], core.grid_m, r, t, mcfg.bev_n, mcfg.extent_m,
-                                 cfg.match_samples, generator)
+                                 cfg.match_samples, generator, on_crop)
     total = cfg.vce_weight * vce + cfg.match_weight * match
     terms = {"vce": vce, "match": match}
     if cfg.use_height_loss and "height" in batch:
         h = height_loss(out["grd_height"], batch["height"], pairs, batch["gsd"], batch["sat_size"],
-                        cfg.height_k)
+                        cfg.height_k, shift)
         total, terms["height"] = total + cfg.height_weight * h, h
     terms["loss"] = total
     return terms
+
+
+def jitter_satellite(batch: dict, max_m: float, generator: torch.Generator) -> dict:
+    """Centre the satellite grid at a random point up to ``max_m`` (east, north) from the crop
+    centre, so the same panorama is seen at many offsets. The labels follow: satellite points
+    relative to the new centre are p' = p - s, so q = R p' + (t + R s)."""
+    shift = ((torch.rand(batch["t"].shape[0], 2, generator=generator) * 2 - 1) * max_m).to(batch["t"].device)
+    return {**batch, "t": batch["t"] + torch.einsum("bij,bj->bi", batch["R"], shift), "sat_shift": shift}
 
 
 def _distributed() -> tuple[int, int]:
@@ -137,10 +151,13 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
         model.train()
         for batch in loader:
             batch = batch_to(batch, device)
+            if cfg.sat_jitter_m > 0:
+                batch = jitter_satellite(batch, cfg.sat_jitter_m, generator)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
                 o = model(batch["grd_dino"], batch["sat_dino"], batch["gsd"], batch["sat_size"],
                           sample_matches=True, generator=generator,
-                          known_yaw=batch["yaw"] if cfg.known_orientation else None)
+                          known_yaw=batch["yaw"] if cfg.known_orientation else None,
+                          sat_shift_m=batch.get("sat_shift"))
             terms = losses(model, o, batch, cfg, generator)
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()

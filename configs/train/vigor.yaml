@@ -35,6 +35,7 @@ train:
   height_weight: 1.0
   max_steps: null
   checkpoint_every: 500
+  sat_jitter_m: 0.0        # > 0: centre the satellite grid up to this many metres from the crop centre (augmentation)
 stream:
   batch_size: 48           # the paper's batch (over all GPUs)
   num_workers: 4

@@ -125,11 +125,14 @@ class SatelliteBEV(nn.Module):
                                   nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
                                   nn.Linear(cfg.d_model, cfg.desc_dim))
 
-    def forward(self, tokens: torch.Tensor, gsd: torch.Tensor, sat_size: torch.Tensor) -> torch.Tensor:
-        """tokens (B, h, w, C) of the whole crop -> descriptors (B, N*N, c)."""
+    def forward(self, tokens: torch.Tensor, gsd: torch.Tensor, sat_size: torch.Tensor,
+                shift_m: torch.Tensor | None = None) -> torch.Tensor:
+        """tokens (B, h, w, C) of the whole crop -> descriptors (B, N*N, c). ``shift_m`` (B, 2):
+        the grid's centre in (east, north) metres from the crop centre (default: the centre)."""
         extent = (gsd * sat_size)[:, None]  # metres covered by the crop
-        x = 0.5 + self.grid_m[None, :, 0] / extent
-        y = 0.5 - self.grid_m[None, :, 1] / extent
+        grid = self.grid_m[None] if shift_m is None else self.grid_m[None] + shift_m[:, None]
+        x = 0.5 + grid[..., 0] / extent
+        y = 0.5 - grid[..., 1] / extent
         loc = torch.stack([x, y], -1)[:, :, None]  # (B, N*N, 1, 2)
         sampled = F.grid_sample(tokens.permute(0, 3, 1, 2), loc * 2 - 1, align_corners=False)
         return F.normalize(self.proj(sampled[..., 0].transpose(1, 2)), dim=-1)

@@ -25,10 +25,11 @@ class ViewBridge(nn.Module):
 
     def forward(self, grd_tokens, sat_tokens, gsd, sat_size, sample_matches: bool = False,
                 use_ransac: bool = False, generator: torch.Generator | None = None,
-                known_yaw: torch.Tensor | None = None) -> dict:
-        """``known_yaw`` (B,) degrees: the heading is given (known orientation), only t is solved."""
+                known_yaw: torch.Tensor | None = None, sat_shift_m: torch.Tensor | None = None) -> dict:
+        """``known_yaw`` (B,) degrees: the heading is given (known orientation), only t is solved.
+        ``sat_shift_m`` (B, 2): the satellite grid's centre relative to the crop centre (training jitter)."""
         grd, height = self.ground(grd_tokens.float())
-        sat = self.satellite(sat_tokens.float(), gsd.float(), sat_size.float())
+        sat = self.satellite(sat_tokens.float(), gsd.float(), sat_size.float(), sat_shift_m)
         s_orig = torch.einsum("bic,bjc->bij", grd, sat) / self.cfg.tau
         probs = self.refiner(s_orig)
         b, n2, _ = probs.shape
