@@ -17,6 +17,7 @@ import io
 import math
 import os
 import random
+from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -279,29 +280,43 @@ class ShardStream(IterableDataset):
             rng = random.Random(f"{self.config.seed}/{self.epoch}/{self.rank}/{worker}")
             raw = _shuffle(raw, bufsize=self.config.shuffle_buffer,
                            initial=self.config.shuffle_buffer, rng=rng)
-        pool = ThreadPoolExecutor(self.config.decode_threads) if self.config.decode_threads > 1 else None
+        batches = self._batches(raw, self.skip_batches[worker])
+        if self.config.decode_threads > 1:
+            yield from self._decoded_in_threads(batches)
+        else:
+            for batch in batches:
+                yield collate([decode_sample(i, self.members, self.config, self.epoch) for i in batch])
 
-        def decode(batch: list[dict]) -> dict:
-            def one(item):
-                return decode_sample(item, self.members, self.config, self.epoch)
-
-            return collate(list(pool.map(one, batch)) if pool else [one(i) for i in batch])
-
+    def _batches(self, raw: Iterator[dict], skip: int) -> Iterator[list[dict]]:
+        """Undecoded batches, the first ``skip`` left out (resume)."""
         batch, skipped = [], 0
-        try:
-            for item in raw:
-                batch.append(item)
-                if len(batch) == self.config.batch_size:
-                    if skipped < self.skip_batches[worker]:
-                        skipped += 1
-                    else:
-                        yield decode(batch)
-                    batch = []
-            if batch and skipped >= self.skip_batches[worker]:
-                yield decode(batch)
-        finally:
-            if pool:
-                pool.shutdown()
+        for item in raw:
+            batch.append(item)
+            if len(batch) == self.config.batch_size:
+                if skipped < skip:
+                    skipped += 1
+                else:
+                    yield batch
+                batch = []
+        if batch and skipped >= skip:
+            yield batch
+
+    def _decoded_in_threads(self, batches: Iterator[list[dict]], depth: int = 2) -> Iterator[dict]:
+        """Decode samples in a thread pool and collate each batch in its own thread, ``depth``
+        batches in flight: reading, decoding and collating overlap (OpenCV's decode and numpy's
+        copies release the GIL), and batches come out in order."""
+        def collated(futures):
+            return collate([f.result() for f in futures])
+
+        with ThreadPoolExecutor(self.config.decode_threads) as decoders, ThreadPoolExecutor(1) as collator:
+            pending: deque = deque()
+            for batch in batches:
+                futures = [decoders.submit(decode_sample, i, self.members, self.config, self.epoch) for i in batch]
+                pending.append(collator.submit(collated, futures))
+                if len(pending) >= depth:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
 
 
 def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epoch: int) -> dict:

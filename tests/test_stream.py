@@ -48,20 +48,40 @@ def test_exactly_once_and_equal_batches(dataset, world, workers):
     assert pads < world and len(real) + pads == world * -(-len(expected) // world)
 
 
-def test_worker_batches_hold_the_same_pixels_as_in_process_ones(dataset):
-    """Batches built in DataLoader workers (written straight into shared memory) equal in-process ones."""
-    def by_key(workers):
+def test_worker_and_thread_batches_hold_the_same_pixels_as_in_process_ones(dataset):
+    """Batches built in DataLoader workers (written straight into shared memory) or decoded in
+    threads (collated in their own thread, batches in flight) equal in-process ones, in order."""
+    def by_key(**kw):
         out = {}
         for b in open_stream(str(dataset / "manifest.json"), "same_area/train", fields=("pano", "sat", "meta"),
-                             batch_size=3, num_workers=workers, shuffle=False):
+                             batch_size=3, shuffle=False, **kw):
             for i, key in enumerate(b["key"]):
                 out[key] = (b["pano"][i].clone(), b["sat"][i].clone(), b["t"][i].clone())
         return out
 
-    ref, got = by_key(0), by_key(2)
-    assert ref.keys() == got.keys()
-    for key, (pano, sat, t) in ref.items():
-        assert got[key][0].equal(pano) and got[key][1].equal(sat) and got[key][2].equal(t), key
+    ref = by_key()
+    for kw in ({"num_workers": 2}, {"decode_threads": 3}, {"num_workers": 2, "decode_threads": 2}):
+        got = by_key(**kw)
+        assert got.keys() == ref.keys(), kw
+        if "num_workers" not in kw:
+            assert list(got) == list(ref), kw  # threads keep the in-process order
+        for key, (pano, sat, t) in ref.items():
+            assert got[key][0].equal(pano) and got[key][1].equal(sat) and got[key][2].equal(t), (kw, key)
+
+
+def test_threaded_stream_resumes_and_stops_cleanly(dataset):
+    url = str(dataset / "manifest.json")
+    kw = dict(fields=("pano", "meta"), batch_size=2, epoch=1, decode_threads=2)
+    full = [b["key"] for b in open_stream(url, "same_area/train", **kw)]
+    first = open_stream(url, "same_area/train", **kw)
+    head = []
+    for b in first:  # leaving mid-epoch shuts the decode threads down
+        head.append(b["key"])
+        if len(head) == 2:
+            break
+    resumed = open_stream(url, "same_area/train", **kw)
+    resumed.load_state_dict(first.state_dict())
+    assert head + [b["key"] for b in resumed] == full
 
 
 def test_drop_policy_leaves_out_less_than_world(dataset):
