@@ -50,6 +50,8 @@ def main() -> None:
     shards, out, batch, workers = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     if not (out / "index.json").exists():
         convert(shards, out)
+    if workers == 0:  # pinned to one core by the caller: one intra-op thread, as for the other loaders
+        torch.set_num_threads(1)
     ds = Decoded(local=str(out), batch_size=batch, shuffle=True, shuffle_seed=0)
     loader = DataLoader(ds, batch_size=batch, num_workers=workers)
     for _ in loader:  # warm-up epoch (page cache, worker start-up)

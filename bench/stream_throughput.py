@@ -46,11 +46,14 @@ ALL_CORES = sorted(os.sched_getaffinity(0))
 def rate(make_loader, workers: int, passes: int = 3) -> tuple[float, float]:
     """(samples/s over whole passes, samples/s after each pass's first batch).
 
-    0 workers (one process, one thread) runs pinned to one core, else on all cores. The second
+    0 workers (one process, one thread: torch's intra-op threads too, which would otherwise fight
+    over the one core in collation) runs pinned to one core, else on all cores. The second
     figure leaves out the start of each pass (DataLoader workers forking, the first shard opening),
     which an epoch of a real dataset pays once per tens of thousands of samples.
     """
     os.sched_setaffinity(0, ALL_CORES[:1] if workers == 0 else ALL_CORES)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1 if workers == 0 else threads)
     for _ in make_loader():  # warm-up: page cache, worker start-up
         pass
     n = steady_n = 0
@@ -67,6 +70,7 @@ def rate(make_loader, workers: int, passes: int = 3) -> tuple[float, float]:
         steady_s += time.perf_counter() - first
     value = n / (time.perf_counter() - start), steady_n / steady_s
     os.sched_setaffinity(0, ALL_CORES)
+    torch.set_num_threads(threads)
     return value
 
 
@@ -132,6 +136,9 @@ def main() -> None:
                 results[(codec, "stream cached features", workers)] = rate(functools.partial(
                     open_stream, url, "all", fields=("grd_dino", "sat_dino", "meta"), batch_size=BATCH,
                     num_workers=workers), workers)
+            results[(codec, "stream cached features, 2 threads", 2)] = rate(functools.partial(
+                open_stream, url, "all", fields=("grd_dino", "sat_dino", "meta"), batch_size=BATCH,
+                decode_threads=2), 2)
             results[(codec, "floor cached features", 0)] = floor(
                 [data / "shards" / "images", data / "shards" / "dinov2"],
                 ("json", "grd_dino.npy", "sat_dino.npy"))
