@@ -145,3 +145,19 @@ def test_satellite_bev_on_a_grid_moved_by_whole_cells_equals_the_neighbouring_ce
         moved = model.satellite(tokens, gsd, size, torch.tensor([[2 * spacing, -spacing]])).view(n, n, -1)
     # two cells east and one south: row + 1, column + 2 (row 0 is north)
     assert torch.allclose(moved[:-1, :-2], centred[1:, 2:], atol=1e-5)
+
+
+def test_pairs_with_off_crop_satellite_cells_leave_the_matching_loss():
+    r, t = _pose(0.0, (0.0, 0.0))
+    s, grid = _perfect_similarity(TINY, r, t)
+    off_crop = grid[:, 0] > 10.0  # say a jittered grid left the crop east of 10 m
+    corrupted = s.clone()
+    corrupted[0, :, off_crop] = 0.0  # whatever the model says about those cells
+    valid = ~off_crop[None]
+
+    def loss(sim, mask):
+        return float(matching_loss(sim, grid, r, t, TINY.bev_n, TINY.extent_m, 256,
+                                   torch.Generator().manual_seed(0), mask)[0])
+
+    assert loss(corrupted, valid) == pytest.approx(loss(s, valid), abs=1e-6)
+    assert loss(corrupted, None) > loss(s, None) + 1.0
