@@ -126,7 +126,7 @@ def test_satellite_jitter_keeps_every_ground_point_on_the_same_crop_point(yaw):
 
     r, t = _pose(yaw, (4.0, -7.0))
     moved = jitter_satellite({"R": r.repeat(5, 1, 1), "t": t.repeat(5, 1)}, 10.0, torch.Generator().manual_seed(0))
-    shift = moved["sat_shift"]
+    shift = moved["sat_shift_m"]
     assert shift.abs().max() <= 10.0 and shift.abs().max() > 1.0
     q = torch.randn(5, 20, 2) * 20
     on_crop = torch.einsum("bji,bkj->bki", r.repeat(5, 1, 1), q - t[:, None])

@@ -55,7 +55,7 @@ def losses(model, out: dict, batch: dict, cfg: TrainConfig, generator) -> dict:
     core = model.module if hasattr(model, "module") else model
     r, t = batch["R"], batch["t"]
     vce = vce_loss(out["R"], out["t"], r, t, cfg.vce_points, cfg.vce_extent_m, generator)
-    shift = batch.get("sat_shift")
+    shift = batch.get("sat_shift_m")
     on_crop = None
     if shift is not None:
         half = (batch["gsd"] * batch["sat_size"])[:, None, None] / 2
@@ -77,7 +77,7 @@ def jitter_satellite(batch: dict, max_m: float, generator: torch.Generator) -> d
     centre, so the same panorama is seen at many offsets. The labels follow: satellite points
     relative to the new centre are p' = p - s, so q = R p' + (t + R s)."""
     shift = ((torch.rand(batch["t"].shape[0], 2, generator=generator) * 2 - 1) * max_m).to(batch["t"].device)
-    return {**batch, "t": batch["t"] + torch.einsum("bij,bj->bi", batch["R"], shift), "sat_shift": shift}
+    return {**batch, "t": batch["t"] + torch.einsum("bij,bj->bi", batch["R"], shift), "sat_shift_m": shift}
 
 
 def _distributed() -> tuple[int, int]:
@@ -157,7 +157,7 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
                 o = model(batch["grd_dino"], batch["sat_dino"], batch["gsd"], batch["sat_size"],
                           sample_matches=True, generator=generator,
                           known_yaw=batch["yaw"] if cfg.known_orientation else None,
-                          sat_shift_m=batch.get("sat_shift"))
+                          sat_shift_m=batch.get("sat_shift_m"))
             terms = losses(model, o, batch, cfg, generator)
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
