@@ -74,6 +74,14 @@ def rate(make_loader, workers: int, passes: int = 3) -> tuple[float, float]:
     return value
 
 
+def stream_rows(results: dict, codec: str, name: str, url: str, fields: tuple[str, ...]) -> None:
+    """Our stream on one core, with two DataLoader workers, and with two decode threads."""
+    for label, workers, kw in ((name, 0, {}), (name, 2, {"num_workers": 2}),
+                               (f"{name}, 2 threads", 2, {"decode_threads": 2})):
+        results[(codec, label, workers)] = rate(functools.partial(
+            open_stream, url, "all", fields=fields, batch_size=BATCH, **kw), workers)
+
+
 def floor(shard_dirs: list[Path], exts: tuple[str, ...]) -> float:
     """Decode the stored members (already in memory) in a tight loop, as the stream would."""
     blobs, keys = [], set()
@@ -123,22 +131,11 @@ def main() -> None:
         prepare(read_vigor(str(world)), config, data, workers=2, progress=False, stages=stages)
         url = str(data / "manifest.json")
         image_fields = ("pano", "sat", "meta")
-        for workers in (0, 2):
-            results[(codec, "stream images", workers)] = rate(functools.partial(
-                open_stream, url, "all", fields=image_fields, batch_size=BATCH, num_workers=workers),
-                workers)
-        results[(codec, "stream images, 2 decode threads", 2)] = rate(functools.partial(
-            open_stream, url, "all", fields=image_fields, batch_size=BATCH, decode_threads=2), 2)
+        stream_rows(results, codec, "stream images", url, image_fields)
         results[(codec, "floor images", 0)] = floor([data / "shards" / "images"],
                                                     ("json", "pano.jpg", f"sat.{codec}"))
         if codec == "jpg":
-            for workers in (0, 2):
-                results[(codec, "stream cached features", workers)] = rate(functools.partial(
-                    open_stream, url, "all", fields=("grd_dino", "sat_dino", "meta"), batch_size=BATCH,
-                    num_workers=workers), workers)
-            results[(codec, "stream cached features, 2 threads", 2)] = rate(functools.partial(
-                open_stream, url, "all", fields=("grd_dino", "sat_dino", "meta"), batch_size=BATCH,
-                decode_threads=2), 2)
+            stream_rows(results, codec, "stream cached features", url, ("grd_dino", "sat_dino", "meta"))
             results[(codec, "floor cached features", 0)] = floor(
                 [data / "shards" / "images", data / "shards" / "dinov2"],
                 ("json", "grd_dino.npy", "sat_dino.npy"))
