@@ -27,6 +27,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from webdataset.filters import _shuffle
 
+from pipeline.buffer_pool import BufferPool
 from pipeline.codecs import decode_member
 from pipeline.manifest import load_manifest, shard_url
 from pipeline.remote import LocalVerifier, ShardCache, check_relative_url, fetch_verified, is_local
@@ -281,11 +282,12 @@ class ShardStream(IterableDataset):
             raw = _shuffle(raw, bufsize=self.config.shuffle_buffer,
                            initial=self.config.shuffle_buffer, rng=rng)
         batches = self._batches(raw, self.skip_batches[worker])
+        pool = None if info else BufferPool()  # workers hand batches over in fresh shared memory
         if self.config.decode_threads > 1:
-            yield from self._decoded_in_threads(batches)
+            yield from self._decoded_in_threads(batches, pool)
         else:
             for batch in batches:
-                yield collate([decode_sample(i, self.members, self.config, self.epoch) for i in batch])
+                yield collate([decode_sample(i, self.members, self.config, self.epoch) for i in batch], pool)
 
     def _batches(self, raw: Iterator[dict], skip: int) -> Iterator[list[dict]]:
         """Undecoded batches, the first ``skip`` left out (resume)."""
@@ -301,12 +303,13 @@ class ShardStream(IterableDataset):
         if batch and skipped >= skip:
             yield batch
 
-    def _decoded_in_threads(self, batches: Iterator[list[dict]], depth: int = 2) -> Iterator[dict]:
+    def _decoded_in_threads(self, batches: Iterator[list[dict]], pool: BufferPool | None,
+                            depth: int = 2) -> Iterator[dict]:
         """Decode samples in a thread pool and collate each batch in its own thread, ``depth``
         batches in flight: reading, decoding and collating overlap (OpenCV's decode and numpy's
         copies release the GIL), and batches come out in order."""
         def collated(futures):
-            return collate([f.result() for f in futures])
+            return collate([f.result() for f in futures], pool)
 
         with ThreadPoolExecutor(self.config.decode_threads) as decoders, ThreadPoolExecutor(1) as collator:
             pending: deque = deque()
@@ -364,47 +367,51 @@ def roll_views(sample: dict, meta: dict, rng: np.random.Generator, limit: float)
     return float(geometry.wrap_degrees(float(meta["yaw"]) - shift / units * 360.0))
 
 
-def stacked(arrays: list[np.ndarray]) -> torch.Tensor:
+def stacked(arrays: list[np.ndarray], pool: BufferPool | None = None) -> torch.Tensor:
     """One (B, ...) tensor of same-shaped arrays, copied once.
 
     Inside a DataLoader worker it is written straight into shared memory (as ``default_collate``
     allocates it), so handing the batch to the main process copies nothing more; a plain tensor
-    would be copied again into shared memory on its way out.
+    would be copied again into shared memory on its way out. Elsewhere it goes into a buffer
+    from ``pool`` when one is given.
     """
     shape, dtype = (len(arrays), *arrays[0].shape), arrays[0].dtype
-    if get_worker_info() is None:
-        return torch.from_numpy(np.stack(arrays))
-    storage = torch.UntypedStorage._new_shared(int(np.prod(shape)) * dtype.itemsize)
-    out = torch.empty(0, dtype=torch.from_numpy(np.empty(0, dtype)).dtype).set_(storage).view(shape)
-    np.stack(arrays, out=out.numpy())
-    return out
+    if get_worker_info() is not None:
+        storage = torch.UntypedStorage._new_shared(int(np.prod(shape)) * dtype.itemsize)
+        out = torch.empty(0, dtype=torch.from_numpy(np.empty(0, dtype)).dtype).set_(storage).view(shape)
+        np.stack(arrays, out=out.numpy())
+        return out
+    buffer = pool.take(shape, dtype) if pool else np.empty(shape, dtype)
+    np.stack(arrays, out=buffer)
+    return torch.from_numpy(buffer)
 
 
-def image_tensor(images: list[np.ndarray]) -> torch.Tensor:
+def image_tensor(images: list[np.ndarray], pool: BufferPool | None = None) -> torch.Tensor:
     """RGB uint8 HWC images -> one channels-last (B, H, W, 3) uint8 tensor.
 
     Images stay uint8 and channels-last, features float16: the least to copy between processes
     and to the GPU; the model permutes and converts on its own device.
     """
-    return stacked(images)
+    return stacked(images, pool)
 
 
-def collate(samples: list[dict]) -> dict:
-    batch: dict = {"key": [s["key"] for s in samples], "city": [s["meta"]["city"] for s in samples],
+def collate(samples: list[dict], pool: BufferPool | None = None) -> dict:
+    metas = [s["meta"] for s in samples]
+    batch: dict = {"key": [s["key"] for s in samples], "city": [m["city"] for m in metas],
                    "is_pad": torch.tensor([s["is_pad"] for s in samples])}
     for f in ("pano", "sat"):
         if f in samples[0]:
-            batch[f] = image_tensor([s[f] for s in samples])
+            batch[f] = image_tensor([s[f] for s in samples], pool)
     for f in ("grd_dino", "sat_dino", "height"):  # float16 as stored: half the bytes to move
         if f in samples[0]:
-            batch[f] = stacked([np.asarray(s[f], np.float16) for s in samples])
+            batch[f] = stacked([np.asarray(s[f], np.float16) for s in samples], pool)
     if "height_layer" in samples[0]:
         layers = np.stack([s["height_layer"] for s in samples]).astype(np.int64)
         batch["height_layer"] = torch.from_numpy(layers)
     for f in ("yaw", "R", "t", "cam_xy"):
         batch[f] = torch.from_numpy(np.stack([np.asarray(s[f], np.float64) for s in samples])).float()
-    batch["gsd"] = torch.tensor([s["meta"]["gsd"] for s in samples], dtype=torch.float32)
-    batch["sat_size"] = torch.tensor([s["meta"]["sat_size"] for s in samples])
+    batch["gsd"] = torch.tensor([m["gsd"] for m in metas], dtype=torch.float32)
+    batch["sat_size"] = torch.tensor([m["sat_size"] for m in metas])
     return batch
 
 

@@ -7,7 +7,9 @@ from collections import Counter
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import torch
 
+from pipeline.buffer_pool import BufferPool
 from pipeline.remote import ShardChecksumError, UnsafeManifestError
 from pipeline.stream import StreamError, open_stream
 from viewbridge import geometry
@@ -67,6 +69,35 @@ def test_worker_and_thread_batches_hold_the_same_pixels_as_in_process_ones(datas
             assert list(got) == list(ref), kw  # threads keep the in-process order
         for key, (pano, sat, t) in ref.items():
             assert got[key][0].equal(pano) and got[key][1].equal(sat) and got[key][2].equal(t), (kw, key)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_reused_batch_buffers_never_change_a_batch_still_held(dataset, threads):
+    """Batches kept by the consumer hold the pixels they had when they arrived, while buffers of
+    dropped batches are reused (one pass keeping every batch, one dropping each after a copy)."""
+    kw = dict(fields=("pano", "sat", "meta"), batch_size=2, shuffle=False, decode_threads=threads)
+    url = str(dataset / "manifest.json")
+    copies, buffers = [], set()
+    for b in open_stream(url, "same_area/train", **kw):
+        copies.append((b["pano"].clone(), b["sat"].clone()))
+        buffers.add(b["pano"].data_ptr())
+    kept = list(open_stream(url, "same_area/train", **kw))
+    assert len(kept) == len(copies) > len(buffers)  # dropped batches' buffers came back
+    for b, (pano, sat) in zip(kept, copies, strict=True):
+        assert b["pano"].equal(pano) and b["sat"].equal(sat)
+
+
+def test_buffer_pool_hands_out_only_buffers_nothing_refers_to():
+    pool = BufferPool(per_shape=2)
+    batch = torch.from_numpy(pool.take((2, 3), np.uint8))
+    row = batch[1]
+    del batch
+    assert not np.shares_memory(pool.take((2, 3), np.uint8), row.numpy())  # a view keeps it held
+    address = row.data_ptr() - 3
+    del row
+    assert pool.take((2, 3), np.uint8).ctypes.data == address  # nothing refers to it: handed out again
+    held = [pool.take((2, 3), np.uint8) for _ in range(3)]  # none free: a fresh one, the pool stays bounded
+    assert len({a.ctypes.data for a in held}) == 3 and len(pool._buffers[((2, 3), "|u1")]) == 2
 
 
 def test_threaded_stream_resumes_and_stops_cleanly(dataset):
