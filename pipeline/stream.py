@@ -339,10 +339,7 @@ def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epo
         rng = np.random.default_rng(
             [config.seed, epoch, int.from_bytes(item["key"].encode()[:16].ljust(16, b"\0"), "big") % 2**63])
         yaw = roll_views(out, meta, rng, limit)
-    size = meta["sat_size"]
-    cam_en = np.array([(meta["cam_x"] - size / 2) * meta["gsd"], -(meta["cam_y"] - size / 2) * meta["gsd"]])
-    r, t = geometry.pose_from_camera(cam_en, yaw)
-    out.update(yaw=yaw, R=r, t=t, cam_xy=np.array([meta["cam_x"], meta["cam_y"]]))
+    out["yaw"] = yaw
     return out
 
 
@@ -395,6 +392,17 @@ def image_tensor(images: list[np.ndarray], pool: BufferPool | None = None) -> to
     return stacked(images, pool)
 
 
+def pose_labels(metas: list[dict], yaws: list[float]) -> dict[str, torch.Tensor]:
+    """Pose labels of a batch in the conventions of geometry.py (one vectorised call)."""
+    cam_xy = np.array([[m["cam_x"], m["cam_y"]] for m in metas], np.float64)
+    half = np.array([m["sat_size"] / 2 for m in metas])
+    gsd = np.array([m["gsd"] for m in metas], np.float64)
+    cam_en = np.stack([(cam_xy[:, 0] - half) * gsd, -(cam_xy[:, 1] - half) * gsd], 1)
+    r, t = geometry.pose_from_camera(cam_en, np.asarray(yaws, np.float64))
+    return {"yaw": torch.tensor(yaws, dtype=torch.float32), "R": torch.from_numpy(r).float(),
+            "t": torch.from_numpy(t).float(), "cam_xy": torch.from_numpy(cam_xy).float()}
+
+
 def collate(samples: list[dict], pool: BufferPool | None = None) -> dict:
     metas = [s["meta"] for s in samples]
     batch: dict = {"key": [s["key"] for s in samples], "city": [m["city"] for m in metas],
@@ -408,8 +416,7 @@ def collate(samples: list[dict], pool: BufferPool | None = None) -> dict:
     if "height_layer" in samples[0]:
         layers = np.stack([s["height_layer"] for s in samples]).astype(np.int64)
         batch["height_layer"] = torch.from_numpy(layers)
-    for f in ("yaw", "R", "t", "cam_xy"):
-        batch[f] = torch.from_numpy(np.stack([np.asarray(s[f], np.float64) for s in samples])).float()
+    batch.update(pose_labels(metas, [s["yaw"] for s in samples]))
     batch["gsd"] = torch.tensor([m["gsd"] for m in metas], dtype=torch.float32)
     batch["sat_size"] = torch.tensor([m["sat_size"] for m in metas])
     return batch
