@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import multiprocessing
 import os
 import socket
 import subprocess
@@ -82,28 +83,54 @@ def stream_rows(results: dict, codec: str, name: str, url: str, fields: tuple[st
             open_stream, url, "all", fields=fields, batch_size=BATCH, **kw), workers)
 
 
-def floor(shard_dirs: list[Path], exts: tuple[str, ...]) -> float:
-    """Decode the stored members (already in memory) in a tight loop, as the stream would."""
-    blobs, keys = [], set()
-    for shard_dir in shard_dirs:
-        for tar_path in sorted(shard_dir.rglob("*.tar")):
-            with tarfile.open(tar_path) as tar:
-                for m in tar:
-                    key, _, ext = m.name.partition(".")
-                    keys.add(key)
-                    if ext in exts:
-                        blobs.append((ext, tar.extractfile(m).read()))
-    os.sched_setaffinity(0, ALL_CORES[:1])
-    start = time.perf_counter()
+def _decode_all(blobs: list[tuple[str, bytes]]) -> None:
     for ext, data in blobs:
         value = decode_member(ext, data, rgb=True)
         if ext.endswith(("jpg", "png")):
             image_tensor([value])
         elif ext.endswith("npy"):
             torch.from_numpy(value)
-    value = len(keys) / (time.perf_counter() - start)
-    os.sched_setaffinity(0, ALL_CORES)
-    return value
+
+
+def _pinned_decode(core: int, blobs: list[tuple[str, bytes]], start, done) -> None:
+    os.sched_setaffinity(0, [core])
+    start.wait()
+    _decode_all(blobs)
+    done.put(time.perf_counter())
+
+
+def floor(shard_dirs: list[Path], exts: tuple[str, ...], cores: int = 1) -> float:
+    """Decode the stored members (already in memory) in a tight loop, as the stream would: in
+    this process pinned to one core, or split over ``cores`` processes pinned one per core
+    (the most any loader on that many cores could decode)."""
+    samples: dict[str, list[tuple[str, bytes]]] = {}
+    for shard_dir in shard_dirs:
+        for tar_path in sorted(shard_dir.rglob("*.tar")):
+            with tarfile.open(tar_path) as tar:
+                for m in tar:
+                    key, _, ext = m.name.partition(".")
+                    samples.setdefault(key, [])
+                    if ext in exts:
+                        samples[key].append((ext, tar.extractfile(m).read()))
+    parts = [[b for blobs in list(samples.values())[i::cores] for b in blobs] for i in range(cores)]
+    if cores == 1:
+        os.sched_setaffinity(0, ALL_CORES[:1])
+        start = time.perf_counter()
+        _decode_all(parts[0])
+        value = len(samples) / (time.perf_counter() - start)
+        os.sched_setaffinity(0, ALL_CORES)
+        return value
+    ctx = multiprocessing.get_context("fork")  # the children inherit the blobs
+    go, done = ctx.Barrier(cores + 1), ctx.Queue()
+    procs = [ctx.Process(target=_pinned_decode, args=(ALL_CORES[i], parts[i], go, done)) for i in range(cores)]
+    for proc in procs:
+        proc.start()
+    go.wait()
+    start = time.perf_counter()
+    end = max(done.get() for _ in procs)
+    for proc in procs:
+        proc.join()
+    return len(samples) / (end - start)
 
 
 def main() -> None:
@@ -132,8 +159,9 @@ def main() -> None:
         url = str(data / "manifest.json")
         image_fields = ("pano", "sat", "meta")
         stream_rows(results, codec, "stream images", url, image_fields)
-        results[(codec, "floor images", 0)] = floor([data / "shards" / "images"],
-                                                    ("json", "pano.jpg", f"sat.{codec}"))
+        image_members = ("json", "pano.jpg", f"sat.{codec}")
+        results[(codec, "floor images", 0)] = floor([data / "shards" / "images"], image_members)
+        results[(codec, "floor images, 2 processes", 2)] = floor([data / "shards" / "images"], image_members, 2)
         if codec == "jpg":
             stream_rows(results, codec, "stream cached features", url, ("grd_dino", "sat_dino", "meta"))
             results[(codec, "floor cached features", 0)] = floor(
