@@ -5,7 +5,8 @@ members in a tight loop), and MosaicML streaming on the same samples converted t
     .venv/bin/python bench/stream_throughput.py [--panoramas 160] [--mds-python /tmp/mds-venv/bin/python]
 
 MosaicML streaming runs from its own virtual environment (never a project dependency); pass its
-interpreter with --mds-python, or it is skipped.
+interpreter with --mds-python, or it is skipped. The raw-file baseline runs with OpenCV and with Pillow
+(as FG2 and CCVPE): `.venv/bin/pip install -e .[bench]`.
 """
 
 from __future__ import annotations
@@ -187,9 +188,10 @@ def main() -> None:
                 os.sched_setaffinity(0, ALL_CORES)
                 value = float(out.stdout.strip().splitlines()[-1])
                 results[(codec, "MosaicML streaming (MDS)", workers)] = value
-    for workers in (0, 2):
-        results[("raw", "raw-file baseline", workers)] = rate(functools.partial(
-            raw_loader, str(world), batch_size=BATCH, num_workers=workers), workers, passes=1)
+    for decoder in ("opencv", "pil"):
+        for workers in (0, 2):
+            results[("raw", f"raw-file baseline, {decoder}", workers)] = rate(functools.partial(
+                raw_loader, str(world), batch_size=BATCH, num_workers=workers, decoder=decoder), workers, passes=1)
     print(f"{'sat codec':<9} {'loader':<32} {'cores':>5} {'samples/s':>10} {'steady':>8}")
     for (codec, name, workers), value in results.items():
         whole, steady = value if isinstance(value, tuple) else (value, float("nan"))
