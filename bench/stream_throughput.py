@@ -22,15 +22,16 @@ import tarfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from transformers import Dinov2Config, Dinov2Model
 
 from bench.raw_baseline import raw_loader
-from pipeline.codecs import decode_member
+from pipeline.codecs import decode_image_into, decode_member, image_shape
 from pipeline.config import load_config
 from pipeline.jobs import prepare
 from pipeline.sources.vigor import read_vigor
-from pipeline.stream import image_tensor, open_stream
+from pipeline.stream import open_stream
 from pipeline.synth.vigor_layout import write_vigor_world
 
 BATCH = 16
@@ -85,12 +86,16 @@ def stream_rows(results: dict, codec: str, name: str, url: str, fields: tuple[st
 
 
 def _decode_all(blobs: list[tuple[str, bytes]]) -> None:
+    """What the stream does per member: images into a batch slot, arrays viewed, JSON parsed."""
+    slots: dict[tuple, np.ndarray] = {}
     for ext, data in blobs:
-        value = decode_member(ext, data, rgb=True)
         if ext.endswith(("jpg", "png")):
-            image_tensor([value])
+            shape = image_shape(ext, data)
+            decode_image_into(ext, data, slots.setdefault(shape, np.empty(shape, np.uint8)))
         elif ext.endswith("npy"):
-            torch.from_numpy(value)
+            torch.from_numpy(decode_member(ext, data))
+        else:
+            decode_member(ext, data)
 
 
 def _pinned_decode(core: int, blobs: list[tuple[str, bytes]], start, done) -> None:

@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from webdataset.filters import _shuffle
 
 from pipeline.buffer_pool import BufferPool
-from pipeline.codecs import decode_member
+from pipeline.codecs import MemberError, decode_image_into, decode_member, image_shape
 from pipeline.manifest import load_manifest, shard_url
 from pipeline.remote import LocalVerifier, ShardCache, check_relative_url, fetch_verified, is_local
 from pipeline.shards import iter_samples
@@ -45,6 +45,7 @@ FIELD_MEMBERS = {
     "height": ("height.npy",),
     "height_layer": ("height_layer.npy",),
 }
+IMAGE_FIELDS = ("pano", "sat")  # decoded straight into the batch's uint8 buffers
 ORIENTATIONS = ("known", "unknown")
 
 
@@ -287,7 +288,9 @@ class ShardStream(IterableDataset):
             yield from self._decoded_in_threads(batches, pool)
         else:
             for batch in batches:
-                yield collate([decode_sample(i, self.members, self.config, self.epoch) for i in batch], pool)
+                images = image_buffers(batch, self.members, pool)
+                yield collate([decode_sample(item, self.members, self.config, self.epoch, slots(images, k))
+                               for k, item in enumerate(batch)], pool, images)
 
     def _batches(self, raw: Iterator[dict], skip: int) -> Iterator[list[dict]]:
         """Undecoded batches, the first ``skip`` left out (resume)."""
@@ -306,29 +309,38 @@ class ShardStream(IterableDataset):
     def _decoded_in_threads(self, batches: Iterator[list[dict]], pool: BufferPool | None,
                             depth: int = 2) -> Iterator[dict]:
         """Decode samples in a thread pool and collate each batch in its own thread, ``depth``
-        batches in flight: reading, decoding and collating overlap (OpenCV's decode and numpy's
+        batches in flight: reading, decoding and collating overlap (the decoders and numpy's
         copies release the GIL), and batches come out in order."""
-        def collated(futures):
-            return collate([f.result() for f in futures], pool)
+        def collated(futures, images):
+            return collate([f.result() for f in futures], pool, images)
 
         with ThreadPoolExecutor(self.config.decode_threads) as decoders, ThreadPoolExecutor(1) as collator:
             pending: deque = deque()
             for batch in batches:
-                futures = [decoders.submit(decode_sample, i, self.members, self.config, self.epoch) for i in batch]
-                pending.append(collator.submit(collated, futures))
+                images = image_buffers(batch, self.members, pool)
+                futures = [decoders.submit(decode_sample, item, self.members, self.config, self.epoch, slots(images, k))
+                           for k, item in enumerate(batch)]
+                pending.append(collator.submit(collated, futures, images))
                 if len(pending) >= depth:
                     yield pending.popleft().result()
             while pending:
                 yield pending.popleft().result()
 
 
-def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epoch: int) -> dict:
-    """Decode the requested members, apply the yaw augmentation, attach the pose labels."""
+def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epoch: int,
+                  image_slots: dict[str, np.ndarray]) -> dict:
+    """Decode the requested members (images into their slots of the batch's buffers), apply the
+    yaw augmentation, attach the heading."""
     raw = item["members"]
     meta = decode_member("json", raw["json"])
     out = {"key": item["key"], "is_pad": item["is_pad"], "meta": meta}
     for f, ext in members.items():
-        if f != "meta":
+        if f in image_slots:
+            try:
+                out[f] = decode_image_into(ext, raw[ext], image_slots[f])
+            except MemberError as e:
+                raise StreamError(f"sample {item['key']}: {e}") from None
+        elif f != "meta":
             out[f] = decode_member(ext, raw[ext], rgb=True)
             scale = f"{f}.scale.npy"
             if scale in raw:
@@ -360,36 +372,53 @@ def roll_views(sample: dict, meta: dict, rng: np.random.Generator, limit: float)
         if (shift * width) % units:
             raise StreamError(f"panorama width {width} is not a multiple of its {units} token columns: "
                               "the image and its features cannot be rolled by the same heading")
-        sample["pano"] = np.roll(sample["pano"], shift * width // units, axis=1)
+        sample["pano"][...] = np.roll(sample["pano"], shift * width // units, axis=1)  # in its batch slot
     return float(geometry.wrap_degrees(float(meta["yaw"]) - shift / units * 360.0))
 
 
-def stacked(arrays: list[np.ndarray], pool: BufferPool | None = None) -> torch.Tensor:
-    """One (B, ...) tensor of same-shaped arrays, copied once.
+def batch_buffer(shape: tuple[int, ...], dtype: np.dtype, pool: BufferPool | None) -> torch.Tensor:
+    """An uninitialised (B, ...) tensor for one batch field.
 
-    Inside a DataLoader worker it is written straight into shared memory (as ``default_collate``
-    allocates it), so handing the batch to the main process copies nothing more; a plain tensor
-    would be copied again into shared memory on its way out. Elsewhere it goes into a buffer
-    from ``pool`` when one is given.
+    Inside a DataLoader worker it lives in shared memory (as ``default_collate`` allocates it), so
+    handing the batch to the main process copies nothing more; a plain tensor would be copied
+    again into shared memory on its way out. Elsewhere it comes from ``pool`` when one is given.
     """
-    shape, dtype = (len(arrays), *arrays[0].shape), arrays[0].dtype
+    dtype = np.dtype(dtype)
     if get_worker_info() is not None:
         storage = torch.UntypedStorage._new_shared(int(np.prod(shape)) * dtype.itemsize)
-        out = torch.empty(0, dtype=torch.from_numpy(np.empty(0, dtype)).dtype).set_(storage).view(shape)
-        np.stack(arrays, out=out.numpy())
-        return out
-    buffer = pool.take(shape, dtype) if pool else np.empty(shape, dtype)
-    np.stack(arrays, out=buffer)
-    return torch.from_numpy(buffer)
+        return torch.empty(0, dtype=torch.from_numpy(np.empty(0, dtype)).dtype).set_(storage).view(shape)
+    return torch.from_numpy(pool.take(shape, dtype) if pool else np.empty(shape, dtype))
 
 
-def image_tensor(images: list[np.ndarray], pool: BufferPool | None = None) -> torch.Tensor:
-    """RGB uint8 HWC images -> one channels-last (B, H, W, 3) uint8 tensor.
+def stacked(arrays: list[np.ndarray], pool: BufferPool | None = None) -> torch.Tensor:
+    """One (B, ...) tensor of same-shaped arrays, copied once into a batch buffer."""
+    out = batch_buffer((len(arrays), *arrays[0].shape), arrays[0].dtype, pool)
+    np.stack(arrays, out=out.numpy())
+    return out
+
+
+def image_buffers(items: list[dict], members: dict[str, str], pool: BufferPool | None) -> dict[str, torch.Tensor]:
+    """One (B, H, W, 3) uint8 channels-last buffer per requested image field, sized from the first
+    sample's header; each sample's image is decoded straight into its slot.
 
     Images stay uint8 and channels-last, features float16: the least to copy between processes
     and to the GPU; the model permutes and converts on its own device.
     """
-    return stacked(images, pool)
+    out = {}
+    for f in IMAGE_FIELDS:
+        if f in members:
+            ext = members[f]
+            try:
+                shape = image_shape(ext, items[0]["members"][ext])
+            except MemberError as e:
+                raise StreamError(f"sample {items[0]['key']}: {e}") from None
+            out[f] = batch_buffer((len(items), *shape), np.uint8, pool)
+    return out
+
+
+def slots(images: dict[str, torch.Tensor], k: int) -> dict[str, np.ndarray]:
+    """Sample ``k``'s slot of each image buffer."""
+    return {f: t[k].numpy() for f, t in images.items()}
 
 
 def pose_labels(metas: list[dict], yaws: list[float]) -> dict[str, torch.Tensor]:
@@ -403,13 +432,11 @@ def pose_labels(metas: list[dict], yaws: list[float]) -> dict[str, torch.Tensor]
             "t": torch.from_numpy(t).float(), "cam_xy": torch.from_numpy(cam_xy).float()}
 
 
-def collate(samples: list[dict], pool: BufferPool | None = None) -> dict:
+def collate(samples: list[dict], pool: BufferPool | None, images: dict[str, torch.Tensor]) -> dict:
+    """The batch dict; ``images`` are the batch's image buffers, already filled by the decode."""
     metas = [s["meta"] for s in samples]
     batch: dict = {"key": [s["key"] for s in samples], "city": [m["city"] for m in metas],
-                   "is_pad": torch.tensor([s["is_pad"] for s in samples])}
-    for f in ("pano", "sat"):
-        if f in samples[0]:
-            batch[f] = image_tensor([s[f] for s in samples], pool)
+                   "is_pad": torch.tensor([s["is_pad"] for s in samples]), **images}
     for f in ("grd_dino", "sat_dino", "height"):  # float16 as stored: half the bytes to move
         if f in samples[0]:
             batch[f] = stacked([np.asarray(s[f], np.float16) for s in samples], pool)
