@@ -220,6 +220,24 @@ class _Opener:
         return io.BytesIO(fetch_verified(url, sha256, nbytes))
 
 
+def opened_ahead(opener: _Opener, reads: list, stages) -> Iterator[tuple[tuple, dict]]:
+    """(read, {stage: open shard file}) for each read, the next read's shards fetched (and
+    verified) in a thread while this one is decoded: a remote fetch overlaps the decoding."""
+    def open_all(ref: ShardRef) -> dict:
+        return {stage: opener.open(*ref.urls[stage]) for stage in stages}
+
+    with ThreadPoolExecutor(1) as fetcher:
+        ahead: deque = deque()
+        for read in reads:
+            ahead.append((read, fetcher.submit(open_all, read[0])))
+            if len(ahead) > 1:
+                done, files = ahead.popleft()
+                yield done, files.result()
+        while ahead:
+            done, files = ahead.popleft()
+            yield done, files.result()
+
+
 class ShardStream(IterableDataset):
     """The per-rank dataset; each DataLoader worker reads its own contiguous range."""
 
@@ -247,9 +265,8 @@ class ShardStream(IterableDataset):
             wanted.setdefault(stage, set()).add(ext)
             if f"{field_name}.scale.npy" in self.manifest["fields"]:
                 wanted[stage].add(f"{field_name}.scale.npy")
-        for ref, a, b, is_pad in reads_for(order, lo, hi):
-            iters = {stage: iter_samples(opener.open(*ref.urls[stage]), ref.urls[stage][0],
-                                         select=exts.__contains__)
+        for (ref, a, b, is_pad), files in opened_ahead(opener, reads_for(order, lo, hi), wanted):
+            iters = {stage: iter_samples(files[stage], ref.urls[stage][0], select=exts.__contains__)
                      for stage, exts in wanted.items()}
             index = 0
             primary = iters.pop("images")
