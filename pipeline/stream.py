@@ -305,9 +305,14 @@ class ShardStream(IterableDataset):
             yield from self._decoded_in_threads(batches, pool)
         else:
             for batch in batches:
-                images = image_buffers(batch, self.members, pool)
-                yield collate([decode_sample(item, self.members, self.config, self.epoch, slots(images, k))
-                               for k, item in enumerate(batch)], pool, images)
+                images, jobs = self._decode_jobs(batch, pool)
+                yield collate([decode_sample(*job) for job in jobs], pool, images)
+
+    def _decode_jobs(self, batch: list[dict], pool: BufferPool | None) -> tuple[dict, list[tuple]]:
+        """The batch's image buffers, and the ``decode_sample`` arguments of each of its samples."""
+        images = image_buffers(batch, self.members, pool)
+        return images, [(item, self.members, self.config, self.epoch, slots(images, k))
+                        for k, item in enumerate(batch)]
 
     def _batches(self, raw: Iterator[dict], skip: int) -> Iterator[list[dict]]:
         """Undecoded batches, the first ``skip`` left out (resume)."""
@@ -334,9 +339,8 @@ class ShardStream(IterableDataset):
         with ThreadPoolExecutor(self.config.decode_threads) as decoders, ThreadPoolExecutor(1) as collator:
             pending: deque = deque()
             for batch in batches:
-                images = image_buffers(batch, self.members, pool)
-                futures = [decoders.submit(decode_sample, item, self.members, self.config, self.epoch, slots(images, k))
-                           for k, item in enumerate(batch)]
+                images, jobs = self._decode_jobs(batch, pool)
+                futures = [decoders.submit(decode_sample, *job) for job in jobs]
                 pending.append(collator.submit(collated, futures, images))
                 if len(pending) >= depth:
                     yield pending.popleft().result()
