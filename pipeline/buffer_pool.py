@@ -14,8 +14,15 @@ import threading
 
 import numpy as np
 
-# references to a pooled buffer that is free: the pool's list and getrefcount's own argument
-_FREE_REFS = 2
+
+def _free_refs() -> int:
+    """What ``getrefcount`` reports for an array that only a list holds, read the way ``take``
+    reads it (2 on CPython 3.11; measured rather than assumed, as interpreters count differently)."""
+    held = [np.empty(0)]
+    return sys.getrefcount(held[0])
+
+
+_FREE_REFS = _free_refs()
 
 
 class BufferPool:
