@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 import torch
 
 from pipeline import models
+from pipeline.allocator import keep_freed_memory
 from pipeline.config import load_config
 from pipeline.stream import StreamError, open_stream
 from viewbridge.evaluate import evaluate_loader, summarize
@@ -66,6 +67,7 @@ def _inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, orienta
 def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> dict:
     from pipeline.manifest import load_manifest
 
+    keep_freed_memory()
     fields = check_inputs(load_manifest(manifest_url), split, cfg)
     loader = _inputs(manifest_url, split, cfg, True, fields)
     model_cfg = dict(cfg["model"])
@@ -91,6 +93,7 @@ def run_evaluate(manifest_url: str, split: str, checkpoint: str, orientation: st
                  cfg: dict, out_dir: str | None) -> tuple[dict, list[dict]]:
     from pipeline.manifest import load_manifest
 
+    keep_freed_memory()
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model, _ = load_model(checkpoint, device)
     fields = check_inputs(load_manifest(manifest_url), split, cfg, ("grd_dino", "sat_dino", "meta"))
