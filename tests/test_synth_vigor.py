@@ -54,3 +54,22 @@ def test_same_seed_same_world(vigor_world, tmp_path):
     assert a == b
     assert (tmp_path / "Chicago" / "panorama" / a[0]).read_bytes() == \
         (tmp_path / "again" / "Chicago" / "panorama" / a[0]).read_bytes()
+
+
+def _names(path):
+    return [line.split()[0] for line in path.read_text().splitlines()]
+
+
+def test_same_area_lists_split_every_panorama_once_at_the_asked_share(vigor_world, tmp_path):
+    from pipeline.synth.vigor_layout import write_vigor_world
+
+    halves = vigor_world / "splits__corrected" / "Chicago"
+    assert len(_names(halves / "same_area_balanced_train__corrected.txt")) == 4  # VIGOR: halves
+    assert len(_names(halves / "same_area_balanced_test__corrected.txt")) == 4
+    write_vigor_world(tmp_path, panoramas=10, seed=0, workers=1, cities=("Chicago",), test_fraction=0.2)
+    for folder, suffix in (("splits", ""), ("splits__corrected", "__corrected")):
+        base = tmp_path / folder / "Chicago"
+        train = _names(base / f"same_area_balanced_train{suffix}.txt")
+        test = _names(base / f"same_area_balanced_test{suffix}.txt")
+        assert (len(train), len(test)) == (8, 2)
+        assert sorted(train + test) == sorted(_names(base / f"pano_label_balanced{suffix}.txt"))

@@ -71,8 +71,12 @@ def _render_tile(job):
 
 
 def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, workers: int = 2,
-                      cities: tuple[str, ...] = CITIES, jpeg_quality: int = 95) -> dict:
-    """Render a VIGOR-layout world with ``panoramas`` cameras spread over ``cities``."""
+                      cities: tuple[str, ...] = CITIES, jpeg_quality: int = 95,
+                      test_fraction: float = 0.5) -> dict:
+    """Render a VIGOR-layout world with ``panoramas`` cameras spread over ``cities``.
+
+    ``test_fraction`` of each city's panoramas go to the same-area test list (VIGOR: half).
+    """
     out = Path(out)
     truth = {"layout": "vigor", "seed": seed, "cities": {}, "panoramas": []}
     pano_jobs, tile_jobs = [], []
@@ -108,7 +112,7 @@ def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, work
             truth["panoramas"].append({**cam.__dict__, "file": cam.filename, "yaw": 0.0})
         for name, (lat, lon) in sorted(tiles.items()):
             tile_jobs.append((city, frame, lat, lon, str(out / city / "satellite" / name)))
-        _write_splits(out, city, lines, sorted(tiles), rng)
+        _write_splits(out, city, lines, sorted(tiles), rng, test_fraction)
         truth["cities"][city] = {"lat0": frame.lat0, "lon0": frame.lon0, "gsd0": frame.gsd0}
         save_scene(out, city, scene)
     run_pool([(_render_tile, j) for j in tile_jobs] + [(_render_pano, j) for j in pano_jobs], workers)
@@ -117,11 +121,13 @@ def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, work
     return {"panoramas": len(pano_jobs), "satellite": len(tile_jobs), "cities": list(cities)}
 
 
-def _write_splits(out: Path, city: str, lines: list[str], tiles: list[str], rng) -> None:
-    """Same-area halves, cross-area 'all' lists, and the tile list, in both label folders."""
+def _write_splits(out: Path, city: str, lines: list[str], tiles: list[str], rng,
+                  test_fraction: float) -> None:
+    """Same-area train/test lists, cross-area 'all' lists, and the tile list, in both label folders."""
     order = rng.permutation(len(lines))
-    train = [lines[i] for i in sorted(order[: len(lines) // 2])]
-    test = [lines[i] for i in sorted(order[len(lines) // 2:])]
+    n_train = int(len(lines) * (1.0 - test_fraction))
+    train = [lines[i] for i in sorted(order[:n_train])]
+    test = [lines[i] for i in sorted(order[n_train:])]
     original = [_as_integer_deltas(line) for line in lines]
     for folder, suffix, convert in (("splits", "", _as_integer_deltas),
                                     ("splits__corrected", "__corrected", lambda s: s)):
