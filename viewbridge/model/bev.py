@@ -44,7 +44,8 @@ class SurfaceModel(nn.Module):
             raise ValueError(f"surface mode {mode!r}: expected accumulated, weighted or max")
         self.mode, self.temperature = mode, temperature
         self.score = nn.Linear(d_model, 1)
-        self.threshold = nn.Parameter(torch.tensor(0.0))  # sigmoid(0) = 0.5
+        if mode == "accumulated":  # only this mode has a threshold (DDP refuses unused parameters)
+            self.threshold = nn.Parameter(torch.tensor(0.0))  # sigmoid(0) = 0.5
         self.register_buffer("z", heights)
 
     def forward(self, per_height: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
