@@ -13,7 +13,7 @@ import torch
 from pipeline import models
 from pipeline.allocator import keep_freed_memory
 from pipeline.config import load_config
-from pipeline.stream import StreamError, open_stream
+from pipeline.stream import StreamError, dist_info, open_stream
 from viewbridge.evaluate import evaluate_loader, summarize
 from viewbridge.model.config import ModelConfig
 from viewbridge.train import TrainConfig, load_model, train
@@ -25,12 +25,19 @@ def train_config(path: str, overrides: tuple[str, ...]) -> dict:
     return load_config("train/vigor", path, overrides)
 
 
-def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, orientation=None):
+def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, orientation=None,
+            distributed: bool = False):
+    """The split's stream. ``stream.batch_size`` is the batch over all ranks: a distributed
+    (training) stream reads this rank's share in batches of batch_size / world size."""
     s = cfg["stream"]
-    return open_stream(manifest, split, fields=fields, batch_size=s["batch_size"], shuffle=shuffle,
+    rank, world = dist_info(None, None) if distributed else (0, 1)
+    if s["batch_size"] % world:
+        raise StreamError(f"stream.batch_size={s['batch_size']} is the batch over all ranks and must "
+                          f"divide evenly among the {world} ranks")
+    return open_stream(manifest, split, fields=fields, batch_size=s["batch_size"] // world, shuffle=shuffle,
                        seed=cfg["train"]["seed"], num_workers=s["num_workers"],
                        orientation=str(orientation or s["orientation"]), shuffle_buffer=s["shuffle_buffer"],
-                       decode_threads=s["decode_threads"])
+                       decode_threads=s["decode_threads"], rank=rank, world_size=world)
 
 
 def check_inputs(manifest: dict, split: str, cfg: dict, fields=FIELDS) -> tuple[str, ...]:
@@ -54,9 +61,10 @@ def check_inputs(manifest: dict, split: str, cfg: dict, fields=FIELDS) -> tuple[
     return tuple(f for f in fields if f != "height" or "height.npy" in manifest["fields"])
 
 
-def _inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, orientation=None):
+def _inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, orientation=None,
+            distributed: bool = False):
     """The stream the model reads: cached tokens, or images turned into tokens by the online backbone."""
-    loader = _stream(manifest, split, cfg, shuffle, fields, orientation)
+    loader = _stream(manifest, split, cfg, shuffle, fields, orientation, distributed)
     if cfg["backbone"]["source"] != "online":
         return loader
     from pipeline.online_backbone import OnlineFeatures
@@ -69,7 +77,7 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
 
     keep_freed_memory()
     fields = check_inputs(load_manifest(manifest_url), split, cfg)
-    loader = _inputs(manifest_url, split, cfg, True, fields)
+    loader = _inputs(manifest_url, split, cfg, True, fields, distributed=True)
     model_cfg = dict(cfg["model"])
     if model_cfg["feature_dim"] == "auto":
         if cfg["backbone"]["source"] == "online":

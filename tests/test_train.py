@@ -1,6 +1,7 @@
 """Training from the real stream: exact resume, clear errors, the CLI's outputs."""
 
 import csv
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -119,3 +120,25 @@ def test_cli_train_then_evaluate(featured, tmp_path):
                                                 "loc_median_m", "ori_mean_deg", "ori_median_deg"]
     assert "loc mean" in run.stdout and (tmp_path / "eval" / "samples.png").is_file()
     assert len(list((tmp_path / "eval").glob("*.parquet"))) == 8
+
+
+
+def _steps_per_epoch(run: Path) -> dict[str, int]:
+    rows = list(csv.DictReader(open(run / "train_log.csv")))
+    return {e: sum(r["epoch"] == e for r in rows) for e in sorted({r["epoch"] for r in rows})}
+
+
+def test_torchrun_splits_the_global_batch_between_ranks(featured, tmp_path):
+    """Two CPU ranks (gloo) share the global batch: an epoch takes as many steps as in one process."""
+    manifest = str(featured / "manifest.json")
+    steps = ("train.epochs=3", "stream.batch_size=4", "stream.val_split=none")
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    run = subprocess.run([*torchrun, "-m", "pipeline", "train", "--manifest", manifest, "--config", TINY,
+                          *(a for s in steps for a in ("--set", s)), "--out", str(tmp_path / "ddp")],
+                         capture_output=True, text=True, timeout=600, env={**os.environ, "GLOO_SOCKET_IFNAME": "lo"})
+    assert run.returncode == 0, run.stderr[-3000:]
+    run_train(manifest, "same_area/train", train_config(TINY, steps), tmp_path / "one", log=lambda *_: None)
+    one, ddp = _steps_per_epoch(tmp_path / "one"), _steps_per_epoch(tmp_path / "ddp")
+    assert ddp == one and len(one) == 3 and min(one.values()) >= 2, (ddp, one)
+    ckpt = torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)
+    assert (ckpt["epoch"], ckpt["step"]) == (3, sum(one.values()))
