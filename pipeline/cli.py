@@ -283,7 +283,8 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path) -> None
 @click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
 @click.option("--orientation", default=("known",), multiple=True, show_default=True,
               help="known | unknown | 20 | 30 (repeatable)")
-@click.option("--ransac", is_flag=True, help="Also evaluate with RANSAC (100 x 256 pairs, 2.5 m).")
+@click.option("--ransac", is_flag=True,
+              help="Also evaluate with RANSAC (100 x 256 pairs; inliers within model.ransac_threshold_m).")
 @click.option("--config", "config_path", default=None)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
 @click.option("--out-csv", default=None, help="split,orientation,ransac,n,loc_mean_m,loc_median_m,...")

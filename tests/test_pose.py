@@ -73,3 +73,41 @@ def test_known_orientation_solves_translation_only():
     r_hat, t_hat = ransac(p, q_noisy, w, sample=8, generator=g, r_known=r[None])
     torch.testing.assert_close(r_hat[0], r, atol=0, rtol=0)
     torch.testing.assert_close(t_hat[0], t, atol=1e-9, rtol=0)
+
+
+def _cell_matches(t_true, n=15, extent=71.0, outlier_share=0.3, seed=0):
+    """Matches between BEV cells as a model sharing each match over the 2 x 2 cells around the true
+    point would give them (bilinear weights), plus random outlier matches; yaw 0."""
+    grid = torch.tensor(geometry.bev_grid(n, extent).reshape(-1, 2), dtype=torch.float64)
+    spacing = extent / (n - 1)
+    q_all, p_all, w_all = [], [], []
+    for q in grid:
+        p_true = q - t_true
+        base = torch.floor((p_true + extent / 2) / spacing) * spacing - extent / 2
+        frac = (p_true - base) / spacing
+        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            w = (frac[0] if dx else 1 - frac[0]) * (frac[1] if dy else 1 - frac[1])
+            q_all.append(q)
+            p_all.append(base + torch.tensor([dx, dy], dtype=torch.float64) * spacing)
+            w_all.append(w)
+    g = torch.Generator().manual_seed(seed)
+    k = int(len(q_all) * outlier_share)
+    q_all += list(grid[torch.randint(0, len(grid), (k,), generator=g)])
+    p_all += list(grid[torch.randint(0, len(grid), (k,), generator=g)])
+    w_all += list(torch.rand(k, generator=g, dtype=torch.float64) * 0.5)
+    return (torch.stack(p_all)[None], torch.stack(q_all)[None], torch.stack(w_all)[None].double(), spacing)
+
+
+def test_ransac_threshold_of_more_than_a_cell_keeps_sub_cell_precision():
+    """The paper's 2.5 m is 1.4 cells of its 1.78 m grid; on a coarse grid a threshold below one
+    cell keeps only one of the cells a match is shared over, and the pose snaps to the grid."""
+    t_true = torch.tensor([1.9, -1.2], dtype=torch.float64)
+    p, q, w, spacing = _cell_matches(t_true)
+    r_known = torch.eye(2, dtype=torch.float64)[None]
+    errors = {}
+    for threshold in (2.5, 1.4 * spacing):
+        g = torch.Generator().manual_seed(0)
+        _, t_hat = ransac(p, q, w, sample=256, threshold=threshold, generator=g, r_known=r_known)
+        errors[threshold] = float((t_hat[0] - t_true).norm())
+    assert errors[1.4 * spacing] < 0.3, errors
+    assert errors[2.5] > 1.0, errors

@@ -10,6 +10,7 @@ model:
   refiner_channels: 2
   refiner_hidden: 64
   matches: 256
+  ransac_threshold_m: 7.1  # the paper's 2.5 m is 1.4 of its 1.78 m cells; these cells are 5.07 m
 train:
   epochs: 30
   lr: 1.0e-3

@@ -19,6 +19,7 @@ model:
   refiner_channels: 4
   refiner_hidden: 256
   matches: 1024
+  ransac_threshold_m: 2.5  # RANSAC inlier distance at test (suppl. D)
   feature_dim: auto        # channels of the cached DINOv2 tokens, read from the data
 train:
   epochs: 100

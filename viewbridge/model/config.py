@@ -28,6 +28,7 @@ class ModelConfig:
     refiner_channels: int = 4
     refiner_hidden: int = 256
     matches: int = 1024  # correspondences fed to Procrustes
+    ransac_threshold_m: float = 2.5  # RANSAC inlier distance (paper suppl. D: 2.5 m, 1.4 cells of its grid)
     feature_dim: int = 1024  # channels of the cached backbone tokens (ViT-L: 1024)
 
     def hash(self) -> str:

@@ -44,7 +44,8 @@ class ViewBridge(nn.Module):
         q, p = self.grid_m[gi], self.grid_m[si]  # ground frame (camera) and satellite frame points
         r_known = None if known_yaw is None else rotation_matrix(torch.deg2rad(known_yaw.float()))
         if use_ransac:
-            r, t = ransac(p.detach(), q.detach(), weights.detach(), generator=generator, r_known=r_known)
+            r, t = ransac(p.detach(), q.detach(), weights.detach(), generator=generator, r_known=r_known,
+                          threshold=self.cfg.ransac_threshold_m)
         elif r_known is not None:
             r, t = weighted_translation(p, q, weights, r_known)
         else:
