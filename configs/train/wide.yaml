@@ -1,7 +1,8 @@
-# The smallest configuration measured to reach half of the crop-centre error on held-out panoramas on a
-# CPU: the quick config, twice as wide, with satellite grid jitter and 4800 steps. On an 800-panorama
-# synthetic world with tiny random DINOv2 tokens, evaluated with `pipeline evaluate --ransac`: 0.455 of
-# the crop centre (0.555 without RANSAC) after 11 minutes of training on 2 cores (BENCHMARKS.md).
+# The CPU recipe that reaches half of the crop-centre error on held-out panoramas
+# (tests/test_learning.py): the quick config, twice as wide, with satellite grid jitter, 2400 steps.
+# On a 500-panorama synthetic world (379 train / 100 test panoramas, tiny random DINOv2 tokens),
+# `pipeline evaluate --ransac` gives 0.38 of the crop-centre error (0.57 without RANSAC) after
+# 7-9 minutes of training on 2 cores (BENCHMARKS.md).
 extends: train/quick
 model:
   d_model: 64
@@ -10,4 +11,4 @@ model:
   desc_dim: 64
 train:
   sat_jitter_m: 10.0
-  max_steps: 4800
+  max_steps: 2400
