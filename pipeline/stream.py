@@ -447,7 +447,7 @@ def pose_labels(metas: list[dict], yaws: list[float]) -> dict[str, torch.Tensor]
     cam_xy = np.array([[m["cam_x"], m["cam_y"]] for m in metas], np.float64)
     half = np.array([m["sat_size"] / 2 for m in metas])
     gsd = np.array([m["gsd"] for m in metas], np.float64)
-    cam_en = np.stack([(cam_xy[:, 0] - half) * gsd, -(cam_xy[:, 1] - half) * gsd], 1)
+    cam_en = np.stack(geometry.sat_pixel_to_enu(cam_xy[:, 0], cam_xy[:, 1], half, half, gsd), 1)
     r, t = geometry.pose_from_camera(cam_en, np.asarray(yaws, np.float64))
     return {"yaw": torch.tensor(yaws, dtype=torch.float32), "R": torch.from_numpy(r).float(),
             "t": torch.from_numpy(t).float(), "cam_xy": torch.from_numpy(cam_xy).float()}
