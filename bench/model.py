@@ -20,7 +20,7 @@ from transformers import Dinov2Config, Dinov2Model
 from viewbridge import geometry
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
-from viewbridge.train import TrainConfig, losses
+from viewbridge.train import TrainConfig, train_step
 
 ARCH = {"small": dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, intermediate_size=1536),
         "large": dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096)}
@@ -57,12 +57,7 @@ def main() -> None:
             with torch.no_grad():
                 backbone(pixel_values=torch.rand(args.batch, 3, h, w, device=device))
                 backbone(pixel_values=torch.rand(args.batch, 3, h, h, device=device))
-        out = model(data["grd_dino"], data["sat_dino"], data["gsd"], data["sat_size"], sample_matches=True,
-                    generator=g)
-        terms = losses(model, out, data, cfg, g)
-        opt.zero_grad()
-        terms["loss"].backward()
-        opt.step()
+        train_step(model, opt, data, cfg, g)
 
     def timed(fn, n):
         fn()

@@ -38,7 +38,7 @@ def measure(config: str, steps: int, keep: bool, threads: int) -> dict:
     from pipeline.training import train_config
     from viewbridge.model.config import ModelConfig
     from viewbridge.model.viewbridge import ViewBridge
-    from viewbridge.train import TrainConfig, jitter_satellite, losses
+    from viewbridge.train import TrainConfig, train_step
 
     if keep:
         keep_freed_memory()
@@ -52,21 +52,12 @@ def measure(config: str, steps: int, keep: bool, threads: int) -> dict:
     g = torch.Generator().manual_seed(0)
     batches = [_batch(cfg["stream"]["batch_size"]) for _ in range(8)]
 
-    def step(b: dict) -> None:
-        b = jitter_satellite(b, tc.sat_jitter_m, g) if tc.sat_jitter_m else b
-        out = model(b["grd_dino"], b["sat_dino"], b["gsd"], b["sat_size"], sample_matches=True, generator=g,
-                    known_yaw=b["yaw"], sat_shift_m=b.get("sat_shift_m"))
-        terms = losses(model, out, b, tc, g)
-        opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        opt.step()
-
     for b in batches:  # warm-up
-        step(b)
+        train_step(model, opt, b, tc, g)
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     start = time.perf_counter()
     for i in range(steps):
-        step(batches[i % len(batches)])
+        train_step(model, opt, batches[i % len(batches)], tc, g)
     seconds = time.perf_counter() - start
     return {"s_per_step": seconds / steps,
             "faults_per_step": (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / steps}

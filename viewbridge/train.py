@@ -80,6 +80,23 @@ def jitter_satellite(batch: dict, max_m: float, generator: torch.Generator) -> d
     return {**batch, "t": batch["t"] + torch.einsum("bij,bj->bi", batch["R"], shift), "sat_shift_m": shift}
 
 
+def train_step(model, opt, batch: dict, cfg: TrainConfig, generator: torch.Generator,
+               amp: bool = False) -> dict:
+    """One optimiser step on a batch already on the model's device; returns the loss terms."""
+    if cfg.sat_jitter_m > 0:
+        batch = jitter_satellite(batch, cfg.sat_jitter_m, generator)
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+        out = model(batch["grd_dino"], batch["sat_dino"], batch["gsd"], batch["sat_size"],
+                    sample_matches=True, generator=generator,
+                    known_yaw=batch["yaw"] if cfg.known_orientation else None,
+                    sat_shift_m=batch.get("sat_shift_m"))
+    terms = losses(model, out, batch, cfg, generator)
+    opt.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    opt.step()
+    return terms
+
+
 def _distributed() -> tuple[int, int]:
     if int(os.environ.get("WORLD_SIZE", 1)) > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
@@ -150,18 +167,7 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
     while epoch < cfg.epochs:
         model.train()
         for batch in loader:
-            batch = batch_to(batch, device)
-            if cfg.sat_jitter_m > 0:
-                batch = jitter_satellite(batch, cfg.sat_jitter_m, generator)
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
-                o = model(batch["grd_dino"], batch["sat_dino"], batch["gsd"], batch["sat_size"],
-                          sample_matches=True, generator=generator,
-                          known_yaw=batch["yaw"] if cfg.known_orientation else None,
-                          sat_shift_m=batch.get("sat_shift_m"))
-            terms = losses(model, o, batch, cfg, generator)
-            opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
-            opt.step()
+            terms = train_step(model, opt, batch_to(batch, device), cfg, generator, amp)
             step += 1
             if rank == 0:
                 with open(log_file, "a", newline="") as f:
