@@ -73,3 +73,23 @@ def test_same_area_lists_split_every_panorama_once_at_the_asked_share(vigor_worl
         test = _names(base / f"same_area_balanced_test{suffix}.txt")
         assert (len(train), len(test)) == (8, 2)
         assert sorted(train + test) == sorted(_names(base / f"pano_label_balanced{suffix}.txt"))
+
+
+def test_smaller_panoramas_show_the_same_world(tmp_path):
+    """``pano_size`` renders the same cameras and scene at another resolution (for tests that
+    need many panoramas): the full-size file, area-resized, matches pixel for pixel but at edges."""
+    import numpy as np
+
+    from pipeline.synth.vigor_layout import write_vigor_world
+
+    write_vigor_world(tmp_path / "full", panoramas=2, seed=0, workers=1, cities=("Chicago",))
+    write_vigor_world(tmp_path / "small", panoramas=2, seed=0, workers=1, cities=("Chicago",),
+                      pano_size=(256, 512))
+    full = sorted((tmp_path / "full" / "Chicago" / "panorama").iterdir())
+    assert [p.name for p in full] == sorted(p.name for p in (tmp_path / "small" / "Chicago" / "panorama").iterdir())
+    for path in full:
+        small = cv2.imread(str(tmp_path / "small" / "Chicago" / "panorama" / path.name)).astype(float)
+        assert small.shape == (256, 512, 3)
+        reduced = cv2.resize(cv2.imread(str(path)), (512, 256), interpolation=cv2.INTER_AREA).astype(float)
+        diff = np.abs(reduced - small).max(-1)
+        assert np.median(diff) <= 1 and diff.mean() < 4

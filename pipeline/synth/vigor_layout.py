@@ -59,8 +59,8 @@ def _label_tiles(city: str, frame: WorldFrame, cam: Camera):
 
 
 def _render_pano(job):
-    city, east, north, height, path, quality = job
-    r = render_panorama(SCENES[city], east, north, height, PANO_W, PANO_H)
+    city, east, north, height, path, quality, (pano_h, pano_w) = job
+    r = render_panorama(SCENES[city], east, north, height, pano_w, pano_h)
     cv2.imwrite(path, r.image, [cv2.IMWRITE_JPEG_QUALITY, quality])
 
 
@@ -72,10 +72,12 @@ def _render_tile(job):
 
 def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, workers: int = 2,
                       cities: tuple[str, ...] = CITIES, jpeg_quality: int = 95,
-                      test_fraction: float = 0.5) -> dict:
+                      test_fraction: float = 0.5, pano_size: tuple[int, int] = (PANO_H, PANO_W)) -> dict:
     """Render a VIGOR-layout world with ``panoramas`` cameras spread over ``cities``.
 
     ``test_fraction`` of each city's panoramas go to the same-area test list (VIGOR: half).
+    ``pano_size`` (height, width): VIGOR's 1024 x 2048 unless a test needs many panoramas fast
+    (the pipeline reads any 2:1 panorama).
     """
     out = Path(out)
     truth = {"layout": "vigor", "seed": seed, "cities": {}, "panoramas": []}
@@ -108,7 +110,7 @@ def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, work
                 fields += [name, f"{round(d_row):.1f}", f"{round(d_col):.1f}"]
             lines.append(" ".join(fields))
             pano_jobs.append((city, cam.east, cam.north, cam.height,
-                              str(out / city / "panorama" / cam.filename), jpeg_quality))
+                              str(out / city / "panorama" / cam.filename), jpeg_quality, pano_size))
             truth["panoramas"].append({**cam.__dict__, "file": cam.filename, "yaw": 0.0})
         for name, (lat, lon) in sorted(tiles.items()):
             tile_jobs.append((city, frame, lat, lon, str(out / city / "satellite" / name)))
