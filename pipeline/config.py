@@ -24,8 +24,19 @@ def load_config(dataset: str, path: str | None = None, overrides: tuple[str, ...
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected key=value (e.g. pano.height=256)")
         key, value = item.split("=", 1)
-        set_key(config, key, yaml.safe_load(value))
+        set_key(config, key, parse_value(value))
     return config
+
+
+def parse_value(text: str):
+    """An override's value as YAML, except that ``2e-3`` is a number (YAML 1.1 reads it as a string)."""
+    value = yaml.safe_load(text)
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            pass
+    return value
 
 
 def _read(source: Path) -> dict:
