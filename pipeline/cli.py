@@ -267,12 +267,12 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path) -> None
     from pipeline.models import ModelError
     from pipeline.stream import StreamError
     from pipeline.training import run_train, train_config
-    from viewbridge.train import CheckpointError
+    from viewbridge.train import CheckpointError, TrainConfigError
 
     try:
         cfg = train_config(config_path, online_backbone(overrides, dinov2_path))
         metrics = run_train(manifest, split, cfg, out, log=click.echo)
-    except (ConfigError, StreamError, CheckpointError, ModelError) as err:
+    except (ConfigError, StreamError, CheckpointError, TrainConfigError, ModelError) as err:
         raise click.ClickException(str(err)) from None
     click.echo(f"train: done -> {out}/last.pt, log {out}/train_log.csv, plot {out}/loss.png {metrics}")
 

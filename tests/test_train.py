@@ -12,7 +12,7 @@ import torch
 from pipeline.stream import StreamError, open_stream
 from pipeline.training import run_train, train_config
 from tests.conftest import model_config, run_prepare
-from viewbridge.train import CheckpointError
+from viewbridge.train import CheckpointError, TrainConfig, TrainConfigError, learning_rate
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 TINY = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.yaml")
@@ -32,7 +32,7 @@ def _weights(run: Path) -> dict:
 def test_resume_continues_to_the_same_weights(featured, tmp_path):
     torch.set_num_threads(1)
     manifest = str(featured / "manifest.json")
-    steps = ("train.epochs=5", "stream.batch_size=4")
+    steps = ("train.epochs=5", "stream.batch_size=4", "train.warmup_steps=5")  # the ramp spans the resume
     run_train(manifest, "same_area/train", train_config(TINY, (*steps, "train.max_steps=7")), tmp_path / "a",
               log=lambda *_: None)
     run_train(manifest, "same_area/train", train_config(TINY, (*steps, "train.max_steps=3")), tmp_path / "b",
@@ -45,6 +45,20 @@ def test_resume_continues_to_the_same_weights(featured, tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
     rows = list(csv.DictReader(open(tmp_path / "b" / "train_log.csv")))
     assert [int(r["step"]) for r in rows] == list(range(1, 8))
+    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-3 * k / 5 for k in (1, 2, 3, 4, 5, 5, 5)])
+
+
+def test_cosine_schedule_warms_up_then_decays_to_zero_at_max_steps():
+    cfg = TrainConfig(lr=1e-3, lr_schedule="cosine", warmup_steps=10, max_steps=110)
+    lrs = [learning_rate(cfg, s) for s in range(110)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert lrs[60] == pytest.approx(5e-4)  # half-way through the decay
+    assert all(a >= b for a, b in zip(lrs[9:-1], lrs[10:], strict=True))
+    assert lrs[-1] < 1e-6
+    with pytest.raises(TrainConfigError, match="max_steps"):
+        TrainConfig(lr_schedule="cosine")
+    with pytest.raises(TrainConfigError, match="expected constant or cosine"):
+        TrainConfig(lr_schedule="step")
 
 
 def test_checkpoint_from_another_config_is_refused(featured, tmp_path):

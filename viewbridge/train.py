@@ -7,6 +7,7 @@ Loaders are duck-typed (iterable of batch dicts with ``set_epoch``, ``state_dict
 from __future__ import annotations
 
 import csv
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -21,10 +22,16 @@ from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
 
 
+class TrainConfigError(ValueError):
+    pass
+
+
 @dataclass
 class TrainConfig:
     epochs: int = 100
     lr: float = 1e-4
+    lr_schedule: str = "constant"  # constant | cosine (linear warm-up, then cosine decay to 0 at max_steps)
+    warmup_steps: int = 0
     weight_decay: float = 1e-2
     seed: int = 0
     vce_points: int = 100
@@ -41,9 +48,26 @@ class TrainConfig:
     sat_jitter_m: float = 0.0  # centre the satellite grid up to this far from the crop centre (augmentation)
     model: ModelConfig = field(default_factory=ModelConfig)
 
+    def __post_init__(self):
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise TrainConfigError(f"train.lr_schedule={self.lr_schedule!r}: expected constant or cosine")
+        if self.lr_schedule == "cosine" and not self.max_steps:
+            raise TrainConfigError("train.lr_schedule=cosine decays to 0 at train.max_steps: set train.max_steps")
+
 
 class CheckpointError(ValueError):
     pass
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based): a pure function of the step, so a
+    resumed run follows the same schedule."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    span = max(cfg.max_steps - cfg.warmup_steps, 1)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(step - cfg.warmup_steps, span) / span))
 
 
 def batch_to(batch: dict, device: str) -> dict:
@@ -167,13 +191,16 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
     while epoch < cfg.epochs:
         model.train()
         for batch in loader:
+            lr = learning_rate(cfg, step)
+            for group in opt.param_groups:
+                group["lr"] = lr
             terms = train_step(model, opt, batch_to(batch, device), cfg, generator, amp)
             step += 1
             if rank == 0:
                 with open(log_file, "a", newline="") as f:
                     csv.writer(f).writerow([step, epoch] + [f"{terms[k].item():.5f}" if k in terms else ""
                                                             for k in fields[2:6]]
-                                           + [cfg.lr, f"{time.perf_counter() - start:.1f}"])
+                                           + [lr, f"{time.perf_counter() - start:.1f}"])
             if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and rank == 0:
                 save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator)
             if cfg.max_steps and step >= cfg.max_steps:

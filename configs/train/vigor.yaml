@@ -24,6 +24,8 @@ model:
 train:
   epochs: 100
   lr: 1.0e-4
+  lr_schedule: constant    # constant | cosine (decays to 0 at max_steps, which it needs)
+  warmup_steps: 0          # linear warm-up from lr / warmup_steps (either schedule)
   weight_decay: 1.0e-2
   seed: 0
   vce_points: 100
