@@ -1,9 +1,10 @@
 """Training learns: a small configuration, trained on CPU through the real stream, localizes
 held-out panoramas to below half of the error of predicting the crop centre.
 
-`configs/train/wide.yaml` on a 500-panorama world (379 train / 100 held-out panoramas): measured
-0.38 of the crop-centre error with RANSAC and 0.57 without (BENCHMARKS.md); about 10 minutes on
-2 cores, most of it the 2400 training steps.
+`configs/train/wide.yaml` on a 500-panorama world (379 train / 100 held-out panoramas, rendered at
+half VIGOR's panorama size), 1800 steps: 0.39 and 0.44 of the crop-centre error with RANSAC and
+0.62 without for training seeds 2 and 3 (at 1200 steps, seeds 0-3: 0.39-0.46 and 0.61-0.65;
+BENCHMARKS.md). About 7 minutes on 2 cores, 5.5 of them the training steps.
 """
 
 from pathlib import Path
@@ -20,13 +21,14 @@ from tests.conftest import model_config
 pytestmark = pytest.mark.slow
 WIDE = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "wide.yaml")
 WORLD = ("pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3", "shard_size=16",
-         "dinov2.pano_input=[252,504]", "dinov2.sat_input=[252,252]", "val_fraction=0.05")
+         "dinov2.pano_input=[252,504]", "dinov2.sat_input=[252,252]", "val_fraction=0.05",
+         "source_sizes.pano=[512,1024]")
 
 
 @pytest.fixture(scope="module")
 def featured_world(tiny_models, tmp_path_factory):
     root, out = tmp_path_factory.mktemp("learn_world"), tmp_path_factory.mktemp("learn_ds")
-    write_vigor_world(root, panoramas=500, seed=0, workers=2, test_fraction=0.2)
+    write_vigor_world(root, panoramas=500, seed=0, workers=2, test_fraction=0.2, pano_size=(512, 1024))
     config = model_config(tiny_models, *WORLD)
     source = read_vigor(str(root), config["labels"], config["semi_positives"], config["val_fraction"],
                         config["split_seed"])
@@ -34,6 +36,7 @@ def featured_world(tiny_models, tmp_path_factory):
     return out
 
 
+@pytest.mark.timeout(900)  # world, training and evaluation: about 420 s here (the suite: 600 s)
 def test_wide_config_halves_the_crop_centre_error_on_held_out_panoramas(featured_world, tmp_path):
     torch.set_num_threads(2)
     manifest = str(featured_world / "manifest.json")
