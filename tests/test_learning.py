@@ -2,9 +2,9 @@
 held-out panoramas to below half of the error of predicting the crop centre.
 
 `configs/train/wide.yaml` on a 500-panorama world (379 train / 100 held-out panoramas, rendered at
-half VIGOR's panorama size), 1800 steps: 0.39 and 0.44 of the crop-centre error with RANSAC and
-0.62 without for training seeds 2 and 3 (at 1200 steps, seeds 0-3: 0.39-0.46 and 0.61-0.65;
-BENCHMARKS.md). About 7 minutes on 2 cores, 5.5 of them the training steps.
+half VIGOR's panorama size), 1200 steps: 0.395 of the crop-centre error with RANSAC and 0.61 without
+(training seeds 0-3: 0.39-0.46 and 0.61-0.65, BENCHMARKS.md). About 5 minutes on 2 cores, 3.5 of
+them the training steps.
 """
 
 from pathlib import Path
@@ -36,7 +36,7 @@ def featured_world(tiny_models, tmp_path_factory):
     return out
 
 
-@pytest.mark.timeout(900)  # world, training and evaluation: about 420 s here (the suite: 600 s)
+@pytest.mark.timeout(900)  # world, training and evaluation: about 300 s here (the suite: 600 s)
 def test_wide_config_halves_the_crop_centre_error_on_held_out_panoramas(featured_world, tmp_path):
     torch.set_num_threads(2)
     manifest = str(featured_world / "manifest.json")
