@@ -19,13 +19,30 @@ def main() -> None:
 @click.option("--panoramas", default=200, show_default=True, help="Cameras, spread over the cities.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--workers", default=2, show_default=True, help="Render processes.")
-def synth(layout: str, out: str, panoramas: int, seed: int, workers: int) -> None:
+@click.option("--test-fraction", type=click.FloatRange(0, 1), default=None,
+              help="VIGOR: share of each city's panoramas in the same-area test list [default: 0.5, VIGOR's].")
+@click.option("--pano-size", default=None, metavar="HxW",
+              help="VIGOR: panorama size [default: 1024x2048, VIGOR's]; prepare such a world with "
+                   "--set source_sizes.pano=[H,W].")
+def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_fraction: float | None,
+          pano_size: str | None) -> None:
     """Render a synthetic city into a real dataset layout (the truth goes to OUT/_synth/)."""
     from pipeline.synth.dressd_layout import write_dressd_world
     from pipeline.synth.vigor_layout import write_vigor_world
 
+    options = {}
+    if test_fraction is not None:
+        options["test_fraction"] = test_fraction
+    if pano_size is not None:
+        h, _, w = pano_size.partition("x")
+        if not (h.isdigit() and w.isdigit() and int(w) == 2 * int(h) > 0):
+            raise click.BadParameter(f"{pano_size!r}: expected HxW with W = 2 H (equirectangular), "
+                                     "e.g. 512x1024", param_hint="--pano-size")
+        options["pano_size"] = (int(h), int(w))
+    if options and layout != "vigor":
+        raise click.UsageError("--test-fraction and --pano-size apply to --layout vigor only")
     writer = write_vigor_world if layout == "vigor" else write_dressd_world
-    info = writer(out, panoramas=panoramas, seed=seed, workers=workers)
+    info = writer(out, panoramas=panoramas, seed=seed, workers=workers, **options)
     click.echo(f"synth {layout}: {info['panoramas']} panoramas, {info['satellite']} satellite "
                f"tiles over {', '.join(info['cities'])} -> {out}")
 

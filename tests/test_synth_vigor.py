@@ -93,3 +93,22 @@ def test_smaller_panoramas_show_the_same_world(tmp_path):
         reduced = cv2.resize(cv2.imread(str(path)), (512, 256), interpolation=cv2.INTER_AREA).astype(float)
         diff = np.abs(reduced - small).max(-1)
         assert np.median(diff) <= 1 and diff.mean() < 4
+
+
+def test_cli_synth_takes_the_test_share_and_panorama_size(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pipeline = str(Path(sys.executable).parent / "pipeline")
+    run = subprocess.run([pipeline, "synth", "--layout", "vigor", "--out", str(tmp_path / "w"), "--panoramas", "8",
+                          "--workers", "1", "--test-fraction", "0.25", "--pano-size", "128x256"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    panos = list((tmp_path / "w").glob("*/panorama/*.jpg"))
+    assert len(panos) == 8 and cv2.imread(str(panos[0])).shape == (128, 256, 3)
+    tests = [_names(p) for p in (tmp_path / "w" / "splits__corrected").glob("*/same_area_balanced_test__corrected.txt")]
+    assert sum(map(len, tests)) == 4  # 2 per city, a quarter of each in test, rounded up to whole panoramas
+    bad = subprocess.run([pipeline, "synth", "--out", str(tmp_path / "x"), "--pano-size", "512x512"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "W = 2 H" in bad.stderr
