@@ -77,6 +77,7 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
 
     keep_freed_memory()
     fields = check_inputs(load_manifest(manifest_url), split, cfg)
+    TrainConfig(**cfg["train"])  # a bad train section fails here, before any stream starts
     loader = _inputs(manifest_url, split, cfg, True, fields, distributed=True)
     model_cfg = dict(cfg["model"])
     if model_cfg["feature_dim"] == "auto":

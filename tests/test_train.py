@@ -61,6 +61,19 @@ def test_cosine_schedule_warms_up_then_decays_to_zero_at_max_steps():
         TrainConfig(lr_schedule="step")
 
 
+def test_bad_train_section_fails_before_the_stream_starts(featured, tmp_path, monkeypatch):
+    import pipeline.training
+
+    def no_stream(*_, **__):
+        raise AssertionError("the stream was opened")
+
+    monkeypatch.setattr(pipeline.training, "open_stream", no_stream)
+    with pytest.raises(TrainConfigError, match="set train.max_steps"):
+        run_train(str(featured / "manifest.json"), "same_area/train",
+                  train_config(TINY, ("train.lr_schedule=cosine",)), tmp_path / "r")
+    assert not (tmp_path / "r").exists()
+
+
 def test_checkpoint_from_another_config_is_refused(featured, tmp_path):
     manifest = str(featured / "manifest.json")
     run_train(manifest, "same_area/train", train_config(TINY, ("train.max_steps=1",)), tmp_path,
