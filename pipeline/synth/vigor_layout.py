@@ -76,8 +76,8 @@ def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, work
     """Render a VIGOR-layout world with ``panoramas`` cameras spread over ``cities``.
 
     ``test_fraction`` of each city's panoramas go to the same-area test list (VIGOR: half).
-    ``pano_size`` (height, width): VIGOR's 1024 x 2048 unless a test needs many panoramas fast
-    (the pipeline reads any 2:1 panorama).
+    ``pano_size`` (height, width): VIGOR's 1024 x 2048 unless a test needs many panoramas fast;
+    prepare such a world with ``source_sizes.pano`` set to the same size.
     """
     out = Path(out)
     truth = {"layout": "vigor", "seed": seed, "cities": {}, "panoramas": []}
