@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +78,7 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
 
     keep_freed_memory()
     fields = check_inputs(load_manifest(manifest_url), split, cfg)
-    TrainConfig(**cfg["train"])  # a bad train section fails here, before any stream starts
+    tc = TrainConfig(**cfg["train"], known_orientation=cfg["stream"]["orientation"] == "known")  # before any stream
     loader = _inputs(manifest_url, split, cfg, True, fields, distributed=True)
     model_cfg = dict(cfg["model"])
     if model_cfg["feature_dim"] == "auto":
@@ -86,8 +87,7 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
         else:
             first = next(iter(_stream(manifest_url, split, cfg, shuffle=False, fields=("grd_dino", "meta"))))
             model_cfg["feature_dim"] = int(first["grd_dino"].shape[-1])
-    tc = TrainConfig(**cfg["train"], model=ModelConfig(**model_cfg),
-                     known_orientation=cfg["stream"]["orientation"] == "known")
+    tc = replace(tc, model=ModelConfig(**model_cfg))
     val_split = cfg["stream"]["val_split"]
     if val_split == "auto":
         val_split = split.replace("/train", "/val")
