@@ -12,3 +12,4 @@ sat:
   size: 640               # 76.8 m at 0.12 m/px: covers the 30 m valid area around the camera
   gsd: 0.12               # "1 px ~ 0.12 m" (paper, Tab. 3)
   codec: jpg
+  split_shift_px: 0       # correspondence fields need the camera-centred geometry

@@ -48,7 +48,8 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
         yaw = residual_yaw(sample.yaw, src_pano_hw[1])
         tile_hw = imageio.header_size(tile_bytes, sample.sat_path, src_sat_hw)
     cam_src, src_gsd = satellite_geometry(sample, tile_hw)
-    crop = crop_geometry(tile_hw[1], src_gsd, cam_src, sat_cfg["size"], sat_cfg["gsd"])
+    shift = split_shift(sample, sat_cfg)
+    crop = crop_geometry(tile_hw[1], src_gsd, cam_src, sat_cfg["size"], sat_cfg["gsd"], shift)
     row = {
         "key": sample.key, "group": sample.group, "city": sample.city,
         "lat": sample.lat, "lon": sample.lon, "cam_x": crop.cam_x, "cam_y": crop.cam_y,
@@ -60,6 +61,8 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
         "sat_valid_x1": crop.valid_box[2], "sat_valid_y1": crop.valid_box[3],
         "src_cam_x": cam_src[0], "src_cam_y": cam_src[1], "src_gsd": src_gsd,
     }
+    if "rands" in sample.extra:
+        row.update(shift_x_px=shift[0], shift_y_px=shift[1])
     if not with_images:
         return row, []
     codec = sat_cfg["codec"]
@@ -68,6 +71,19 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
         (f"sat.{codec}", imageio.encode(warp_crop(tile, crop), codec, sat_cfg["jpeg_quality"],
                                         sat_cfg["png_level"])),
     ]
+
+
+def split_shift(sample: Sample, sat_cfg: dict) -> tuple[float, float]:
+    """Tile pixels by which the satellite content moves before the crop (Slice-Loc's protocol).
+
+    DReSS-D split lines carry ``o_rand x_rand y_rand`` in [-1, 1]; Slice-Loc shifts the tile by
+    ``(x_rand, y_rand) * 160`` px, so the camera lands that far east / south of the crop centre.
+    The values are frozen in the split file: every run and every user sees the same offsets.
+    """
+    rands, range_px = sample.extra.get("rands"), float(sat_cfg.get("split_shift_px", 0))
+    if not rands or not range_px:
+        return 0.0, 0.0
+    return rands[1] * range_px, rands[2] * range_px
 
 
 def read_corner_box(path: str) -> tuple[float, float, float, float]:

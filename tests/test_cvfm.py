@@ -61,14 +61,66 @@ def test_dressd_prepare_reads_the_layout(dressd_world, tmp_path):
     zooms = {c: v["zoom"] for c, v in truth["cities"].items()}
     for _, s in _samples(tmp_path):
         meta = s["json"]
-        # the tile is centred on the camera, so the camera sits at the crop centre
-        assert abs(meta["cam_x"] - 128) < 1 and abs(meta["cam_y"] - 128) < 1
         assert meta["src_gsd"] == pytest.approx(geometry.mercator_gsd(meta["lat"], zooms[meta["city"]]),
                                                 rel=6e-3)
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert {g.split("-")[0] for g in manifest["splits"]["cross_area/test"]} <= {"Chicago", "Johannesburg",
                                                                                 "Sydney"}
     assert manifest["splits"]["cross_area/train"]
+
+
+def _split_rands(root: Path) -> dict[str, list[float]]:
+    """Panorama file -> (o_rand, x_rand, y_rand) of its first split line (independent parser)."""
+    out = {}
+    for name in ("same_area_balanced_train", "same_area_balanced_test", "pano_label_balanced"):
+        for path in sorted((root / "split_slice_loc").glob(f"*/{name}.txt")):
+            for line in path.read_text().splitlines():
+                fields = line.split()
+                out.setdefault(fields[0], [float(v) for v in fields[1:]])
+    return out
+
+
+def _slice_loc_crop(tile: np.ndarray, shift: tuple[float, float], tile_gsd: float, size: int,
+                    gsd: float) -> np.ndarray:
+    """Slice-Loc's order, written independently: translate the tile by +shift, centre-crop the
+    extent of the output, resize to ``size``."""
+    moved = cv2.warpAffine(tile, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), tile.shape[1::-1],
+                           flags=cv2.INTER_LINEAR)
+    side = size * gsd / tile_gsd
+    c = tile.shape[1] / 2
+    scale = size / side
+    m = np.float32([[scale, 0, (side / 2 - c) * scale + 0.5 * scale - 0.5],
+                    [0, scale, (side / 2 - c) * scale + 0.5 * scale - 0.5]])
+    return cv2.warpAffine(moved, m, (size, size), flags=cv2.INTER_AREA)
+
+
+def test_dressd_camera_offsets_are_the_split_shifts(dressd_world, tmp_path):
+    """Slice-Loc's protocol: the camera sits (x_rand, y_rand) * 160 tile px east / south of the
+    crop centre, from the split file's values, and the stored crop shows exactly that."""
+    size, gsd = 256, 0.3
+    run_source("dressd", dressd_world, tmp_path, "shard_size=4", "pano.height=128", "pano.width=256",
+               f"sat.size={size}", f"sat.gsd={gsd}", "sat.codec=png")
+    rands = _split_rands(dressd_world)
+    index = {r["key"]: r for r in pq.read_table(tmp_path / "index.parquet").to_pylist()}
+    checked = 0
+    for key, s in _samples(tmp_path):
+        meta = s["json"]
+        _, x_rand, y_rand = rands[meta["pano_name"]]
+        assert index[key]["shift_x_px"] == pytest.approx(x_rand * 160)
+        assert index[key]["shift_y_px"] == pytest.approx(y_rand * 160)
+        east_m, south_m = (meta["cam_x"] - size / 2) * gsd, (meta["cam_y"] - size / 2) * gsd
+        assert east_m == pytest.approx(x_rand * 160 * meta["src_gsd"], abs=gsd)  # sign and size
+        assert south_m == pytest.approx(y_rand * 160 * meta["src_gsd"], abs=gsd)
+        assert (meta["sat_valid_x0"], meta["sat_valid_y0"]) == (0, 0)  # no padding: the tile allows it
+        assert (meta["sat_valid_x1"], meta["sat_valid_y1"]) == (size, size)
+        tile = cv2.imread(str(dressd_world / meta["city"] / "sat_img" / meta["pano_name"].split(",")[1]
+                              / "satellite.jpg"))
+        ref = _slice_loc_crop(tile, (x_rand * 160, y_rand * 160), meta["src_gsd"], size, gsd)
+        stored = cv2.cvtColor(s["sat.png"], cv2.COLOR_RGB2GRAY).astype(np.float32)
+        (dx, dy), _ = cv2.phaseCorrelate(stored, cv2.cvtColor(ref, cv2.COLOR_BGR2GRAY).astype(np.float32))
+        assert np.hypot(dx, dy) < 1.0, key  # the camera pixel of the metadata is the image's
+        checked += 1
+    assert checked == 12
 
 
 def test_field_matches_the_true_ray_hits(cvfm, dressd_world):

@@ -118,6 +118,16 @@ def test_centred_crop_keeps_centre():
     assert scale == pytest.approx(0.111262 / 0.12)
 
 
+def test_shifted_crop_moves_content_by_the_shift():
+    # Slice-Loc: content moves by +shift, so the tile centre (the camera) lands shift * scale
+    # east / south of the crop centre; no shift is the centred crop.
+    scale, ox, oy = g.shifted_crop_transform(1280, 0.124, 630, 0.12, (100.0, -40.0))
+    assert scale * 640 + ox == pytest.approx(315 + 100 * 0.124 / 0.12)
+    assert scale * 640 + oy == pytest.approx(315 - 40 * 0.124 / 0.12)
+    assert g.shifted_crop_transform(1280, 0.124, 630, 0.12, (0, 0))[1] == pytest.approx(
+        g.centred_crop_transform(1280, 0.124, 630, 0.12)[1])
+
+
 def test_box_gsd_matches_web_mercator_tile():
     # A zoom-19 Mercator tile of 1280 px around Sydney: GSD from its corners = Mercator's.
     lat, lon, size, zoom = -33.8688, 151.2093, 1280, 19

@@ -177,6 +177,18 @@ def centred_crop_transform(src_size: float, src_gsd: float, dst_size: float, dst
     return scale, dst_size / 2 - scale * src_size / 2
 
 
+def shifted_crop_transform(src_size: float, src_gsd: float, dst_size: float, dst_gsd: float,
+                           shift_px: tuple[float, float]):
+    """(scale, offset_x, offset_y) of a crop whose content is the source moved by ``shift_px``.
+
+    Slice-Loc's DReSS-D protocol: the tile is translated by ``shift_px`` source pixels (content
+    moves by +shift) before a centred crop, so the crop's centre sees source point
+    ``(src_size / 2 - shift_x, src_size / 2 - shift_y)`` and ``x_dst = scale * x_src + offset_x``.
+    """
+    scale, offset = centred_crop_transform(src_size, src_gsd, dst_size, dst_gsd)
+    return scale, offset + scale * shift_px[0], offset + scale * shift_px[1]
+
+
 # ---------------------------------------------------------------- pose
 def rotation(yaw_deg: ArrayLike) -> np.ndarray:
     """2-D rotation (..., 2, 2) taking satellite-frame (east, north) into the camera frame."""

@@ -1,4 +1,5 @@
-"""The GSD-scaled satellite crop: a tile resampled to a target GSD and extent about its centre."""
+"""The GSD-scaled satellite crop: a tile resampled to a target GSD and extent about its centre
+(or about a point shifted from it, DReSS-D's localization protocol)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from viewbridge import geometry
 @dataclass
 class CropGeometry:
     scale: float  # crop px per tile px
-    offset: float  # crop coordinate of the tile's left/top edge
+    offset_x: float  # crop coordinates of the tile's left and top edges
+    offset_y: float
     cam_x: float  # camera position in the crop (DATA_CONTRACT.md coordinates)
     cam_y: float
     gsd: float
@@ -28,19 +30,21 @@ class SatelliteCrop:
 
 
 def crop_geometry(tile_px: int, tile_gsd: float, cam_xy: tuple[float, float], size: int,
-                  gsd: float) -> CropGeometry:
-    """Where a square north-up tile of ``tile_px`` px lands in a ``size`` px crop at ``gsd`` m/px."""
-    scale, offset = geometry.centred_crop_transform(tile_px, tile_gsd, size, gsd)
-    lo, hi = max(offset, 0.0), min(scale * tile_px + offset, float(size))
-    return CropGeometry(scale, offset, scale * cam_xy[0] + offset, scale * cam_xy[1] + offset, gsd,
-                        size, (lo, lo, hi, hi))
+                  gsd: float, shift_px: tuple[float, float] = (0.0, 0.0)) -> CropGeometry:
+    """Where a square north-up tile of ``tile_px`` px lands in a ``size`` px crop at ``gsd`` m/px,
+    its content moved by ``shift_px`` tile pixels from the centred crop."""
+    scale, ox, oy = geometry.shifted_crop_transform(tile_px, tile_gsd, size, gsd, shift_px)
+    x0, y0 = max(ox, 0.0), max(oy, 0.0)
+    x1, y1 = min(scale * tile_px + ox, float(size)), min(scale * tile_px + oy, float(size))
+    return CropGeometry(scale, ox, oy, scale * cam_xy[0] + ox, scale * cam_xy[1] + oy, gsd, size,
+                        (x0, y0, x1, y1))
 
 
 def warp_crop(tile: np.ndarray, geo: CropGeometry) -> np.ndarray:
     """Resample ``tile`` into the crop ``geo`` describes (bilinear); black beyond the tile."""
     # OpenCV addresses pixel centres at integer coordinates: x_cv = x - 0.5 on both sides.
-    shift = geo.offset + 0.5 * geo.scale - 0.5
-    matrix = np.float32([[geo.scale, 0, shift], [0, geo.scale, shift]])
+    sx, sy = geo.offset_x + 0.5 * geo.scale - 0.5, geo.offset_y + 0.5 * geo.scale - 0.5
+    matrix = np.float32([[geo.scale, 0, sx], [0, geo.scale, sy]])
     return cv2.warpAffine(tile, matrix, (geo.size, geo.size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
