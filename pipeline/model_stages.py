@@ -84,9 +84,10 @@ def height_outputs(samples: list[tuple[str, dict]], cfg: dict, device: str, dtyp
                 continue
             size = int(cfg["size"])
             small = cv2.resize(d, (size, size), interpolation=cv2.INTER_AREA)
-            h = height.inverse_depth_to_height(small, cfg["anchor_m"], cfg["scale_rule"], cfg["top_m"],
-                                               cfg["metres_per_unit"])
             meta = s["json"]
+            box = tuple(meta[f"sat_valid_{k}"] for k in ("x0", "y0", "x1", "y1"))
+            h = height.inverse_depth_to_height(small, cfg["anchor_m"], cfg["scale_rule"], cfg["top_m"],
+                                               cfg["metres_per_unit"], height.valid_mask(size, meta["sat_size"], box))
             bev = height.sample_at_bev(h, meta["sat_size"], meta["gsd"], int(cfg["bev_n"]),
                                        float(cfg["bev_extent_m"]))
             layers = height.layer_index(bev, int(cfg["layers"]), cfg["z_min"], cfg["z_max"])

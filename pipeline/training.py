@@ -62,6 +62,15 @@ def check_inputs(manifest: dict, split: str, cfg: dict, fields=FIELDS) -> tuple[
     return tuple(f for f in fields if f != "height" or "height.npy" in manifest["fields"])
 
 
+def check_height_supervision(manifest: dict, cfg: dict) -> None:
+    """A height loss with weight > 0 needs the pseudo-height stage: refuse instead of dropping it."""
+    t = cfg["train"]
+    if t["use_height_loss"] and float(t["height_weight"]) > 0 and "height.npy" not in manifest["fields"]:
+        raise StreamError(f"train.height_weight={t['height_weight']} but the dataset has no pseudo-height "
+                          "maps (height.npy): run `pipeline prepare ... --stages height --depth-model PATH`, "
+                          "or train without them (--set train.use_height_loss=false)")
+
+
 def _inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, orientation=None,
             distributed: bool = False):
     """The stream the model reads: cached tokens, or images turned into tokens by the online backbone."""
@@ -77,7 +86,9 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
     from pipeline.manifest import load_manifest
 
     keep_freed_memory()
-    fields = check_inputs(load_manifest(manifest_url), split, cfg)
+    manifest = load_manifest(manifest_url)
+    fields = check_inputs(manifest, split, cfg)
+    check_height_supervision(manifest, cfg)
     tc = TrainConfig(**cfg["train"], known_orientation=cfg["stream"]["orientation"] == "known")  # before any stream
     loader = _inputs(manifest_url, split, cfg, True, fields, distributed=True)
     model_cfg = dict(cfg["model"])

@@ -14,7 +14,7 @@ from pipeline.codecs import decode_member
 from pipeline.models import ModelError, check_depth_anything
 from pipeline.shards import iter_samples
 from pipeline.stages import features
-from pipeline.stages.height import inverse_depth_to_height, layer_index
+from pipeline.stages.height import inverse_depth_to_height, layer_index, valid_mask
 from tests.conftest import model_config, run_prepare
 
 STAGES = ("images", "dinov2", "height")
@@ -97,14 +97,34 @@ def test_height_conversion_anchor_and_monotone_on_the_true_surface(vigor_world):
     assert list(layer_index(np.array([-10.0, -3.0, -2.9, 0.0, 10.0, 25.0]))) == [0, 4, 4, 5, 10, 10]
 
 
-def test_stored_height_maps_hit_the_anchor(featured):
+def test_padding_sets_neither_the_anchor_nor_the_scale():
+    rng = np.random.default_rng(1)
+    inv = rng.uniform(2.0, 3.0, (40, 40))
+    box = (8.0, 4.0, 36.0, 40.0)  # a padded crop: the tile covers x 8..36, y 4..40 of 40 px
+    valid = valid_mask(40, 40, box)
+    assert valid.sum() == 28 * 36
+    for pad in (0.0, 50.0):  # padding seen as farther than the ground, or nearer than any roof
+        padded = np.where(valid, inv, pad)
+        h = inverse_depth_to_height(padded, anchor_m=-3.0, top_m=10.0, valid=valid)
+        assert h[valid].min() == pytest.approx(-3.0) and h[valid].max() == pytest.approx(10.0)
+        assert np.all(h[~valid] == -3.0)
+        np.testing.assert_allclose(h[valid], inverse_depth_to_height(inv[valid]), atol=1e-5)
+
+
+def test_stored_height_maps_hit_the_anchor_inside_the_tile(featured):
     out, _ = featured
-    heights = _read(out, "height")
-    for sample in heights.values():
+    heights, images = _read(out, "height"), _read(out, "images")
+    padded = 0
+    for key, sample in heights.items():
         h = sample["height.npy"].astype(np.float32)
         assert h.shape == (32, 32)
-        assert h.min() == pytest.approx(-3.0, abs=1e-2)
+        meta = images[key]["json"]
+        valid = valid_mask(32, meta["sat_size"], tuple(meta[f"sat_valid_{k}"] for k in ("x0", "y0", "x1", "y1")))
+        padded += int(valid.sum() < valid.size)
+        assert h[valid].min() == pytest.approx(-3.0, abs=1e-2)
+        assert h[valid].max() == pytest.approx(10.0, abs=1e-2)
         assert sample["height_layer.npy"].shape == (41, 41)
+    assert padded >= 16  # 76.8 m crops: the smaller tiles of three of the four cities leave padding
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["fields"]["height.npy"]["anchor_m"] == -3.0
 

@@ -1,6 +1,7 @@
 """Training from the real stream: exact resume, clear errors, the CLI's outputs."""
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -94,6 +95,23 @@ def test_missing_features_and_split_are_clear_errors(small_dataset, tmp_path):
                   train_config(TINY, ("backbone.source=online",)), tmp_path / "r")
 
 
+def test_height_loss_without_the_height_stage_is_refused(featured, tmp_path):
+    import shutil
+
+    no_height = tmp_path / "no_height"
+    shutil.copytree(featured, no_height)
+    manifest = json.loads((no_height / "manifest.json").read_text())
+    for member in ("height.npy", "height_layer.npy"):
+        manifest["fields"].pop(member)
+    (no_height / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(StreamError, match="--stages height"):
+        run_train(str(no_height / "manifest.json"), "same_area/train", train_config(TINY, ()), tmp_path / "r")
+    assert not (tmp_path / "r").exists()
+    run_train(str(no_height / "manifest.json"), "same_area/train",
+              train_config(TINY, ("train.height_weight=0", "train.max_steps=1")), tmp_path / "ok", log=lambda *_: None)
+    assert (tmp_path / "ok" / "last.pt").is_file()
+
+
 def test_online_backbone_gives_the_cached_tokens(featured, tiny_models):
     """The online path (DINOv2 on the streamed images) feeds the model what `prepare` cached."""
     from pipeline.online_backbone import OnlineFeatures
@@ -117,6 +135,7 @@ def test_train_with_the_online_backbone(small_dataset, tiny_models, tmp_path):
     images_only = small_dataset
     run = subprocess.run([PIPELINE, "train", "--manifest", str(images_only / "manifest.json"), "--config", TINY,
                           "--dinov2", tiny_models["dinov2"], "--set", "train.max_steps=2",
+                          "--set", "train.use_height_loss=false",
                           "--set", "backbone.pano_input=[126,252]", "--set", "backbone.sat_input=[126,126]",
                           "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr

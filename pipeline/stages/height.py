@@ -39,17 +39,34 @@ def inverse_depth(model, images_bgr: list[np.ndarray], device: str, dtype: str,
 
 
 def inverse_depth_to_height(inv: np.ndarray, anchor_m: float = -3.0, scale_rule: str = "range",
-                            top_m: float = 10.0, metres_per_unit: float = 1.0) -> np.ndarray:
-    """Heights (m, camera frame) from inverse depth: minimum -> anchor, linear above it."""
-    lo = float(np.min(inv))
+                            top_m: float = 10.0, metres_per_unit: float = 1.0,
+                            valid: np.ndarray | None = None) -> np.ndarray:
+    """Heights (m, camera frame) from inverse depth: minimum -> anchor, linear above it.
+
+    ``valid`` (bool, same shape): the pixels that show the tile. Only they set the minimum and the
+    range (black padding must not become the ground or the top); the others are set to the anchor.
+    """
+    inside = inv if valid is None else inv[valid]
+    if inside.size == 0:
+        return np.full(inv.shape, anchor_m, np.float32)
+    lo = float(np.min(inside))
     if scale_rule == "range":
-        span = float(np.max(inv)) - lo
+        span = float(np.max(inside)) - lo
         scale = (top_m - anchor_m) / span if span > 0 else 0.0
     elif scale_rule == "per_unit":
         scale = metres_per_unit
     else:
         raise ValueError(f"scale_rule={scale_rule!r}: expected 'range' or 'per_unit'")
-    return (anchor_m + (inv - lo) * scale).astype(np.float32)
+    h = anchor_m + (inv - lo) * scale
+    return (h if valid is None else np.where(valid, h, anchor_m)).astype(np.float32)
+
+
+def valid_mask(size: int, crop_size: int, box: tuple[float, float, float, float]) -> np.ndarray:
+    """(size, size) bool: height-map pixels whose centre lies inside the crop's valid box
+    (``sat_valid_x0, y0, x1, y1`` in crop pixels)."""
+    centres = (np.arange(size) + 0.5) * crop_size / size
+    x0, y0, x1, y1 = box
+    return ((centres >= y0) & (centres <= y1))[:, None] & ((centres >= x0) & (centres <= x1))[None, :]
 
 
 def layer_index(height_m: np.ndarray, layers: int = 11, z_min: float = -10.0,
