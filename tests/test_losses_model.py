@@ -51,6 +51,32 @@ def test_matching_loss_is_minimal_for_the_true_correspondences(yaw):
     assert float(good) < 0.05 < float(shifted)
 
 
+def test_match_anchors_are_the_sampled_matches_each_cell_once():
+    """FG2's InfoNCE: the sampled matches are the anchors, mapped with the true pose, de-duplicated."""
+    spacing = TINY.extent_m / (TINY.bev_n - 1)
+    r, t = _pose(90.0, (spacing, 0.0))
+    grid = torch.tensor(geometry.bev_grid(TINY.bev_n, TINY.extent_m), dtype=torch.float32).view(-1, 2)
+    s = torch.randn(1, grid.shape[0], grid.shape[0], generator=torch.Generator().manual_seed(3))
+    gi, si = torch.tensor([[40, 40, 40, 41]]), torch.tensor([[30, 30, 31, 31]])
+    loss, _ = matching_loss(s, grid, r, t, TINY.bev_n, TINY.extent_m, anchors=(gi, si))
+
+    def nll(anchor_cells, ground_anchor: bool) -> float:
+        terms = []
+        for a in anchor_cells:
+            if ground_anchor:  # the true satellite cell of ground cell a: p = R^T (q - t)
+                j, ok = cell_index(r[0].T @ (grid[a] - t[0]), TINY.bev_n, TINY.extent_m)
+                row = s[0, a].log_softmax(0)
+            else:  # the true ground cell of satellite cell a: q = R p + t
+                j, ok = cell_index(r[0] @ grid[a] + t[0], TINY.bev_n, TINY.extent_m)
+                row = s[0, :, a].log_softmax(0)
+            if ok:
+                terms.append(-float(row[j]))
+        return float(np.mean(terms))
+
+    expected = 0.5 * (nll([40, 41], True) + nll([30, 31], False))  # duplicates count once
+    assert float(loss) == pytest.approx(expected, rel=1e-5)
+
+
 def test_height_loss_zero_when_heights_agree():
     r, t = _pose(0.0, (0.0, 0.0))
     s, grid = _perfect_similarity(TINY, r, t)

@@ -14,10 +14,12 @@ def evaluate_loader(model, loader, device: str, use_ransac: bool = False, seed: 
                     known_orientation: bool = False) -> list[dict]:
     """Per-sample errors: metres between predicted and true camera, yaw error in [0, 180] deg.
 
-    ``known_orientation``: the true heading is given to the pose solver (translation only)."""
+    ``known_orientation``: the batch's true heading goes to the model, whose ``known_yaw`` setting
+    decides whether the solver uses it (given: translation only) or solves the full pose (solve)."""
     model.eval()
     generator = torch.Generator().manual_seed(seed)
     records = []
+    solver = "given" if known_orientation and model.cfg.known_yaw == "given" else "solve"
     for batch in loader:
         tensors = {k: v.to(device) for k, v in batch.items() if torch.is_tensor(v)}
         out = model(tensors["grd_dino"], tensors["sat_dino"], tensors["gsd"], tensors["sat_size"],
@@ -29,7 +31,7 @@ def evaluate_loader(model, loader, device: str, use_ransac: bool = False, seed: 
             if bool(batch["is_pad"][i]):
                 continue
             records.append({
-                "key": key, "city": batch["city"][i],
+                "key": key, "city": batch["city"][i], "solver": solver,
                 "loc_err_m": float((cam_hat[i] - cam[i]).norm()),
                 "yaw_err_deg": float(geometry.angular_error_deg(float(yaw_hat[i]), float(yaw[i]))),
                 "centre_err_m": float(cam[i].norm()),
@@ -45,5 +47,6 @@ def summarize(records: list[dict]) -> dict:
     ori = np.array([r["yaw_err_deg"] for r in records])
     centre = np.array([r["centre_err_m"] for r in records])
     return {"n": len(records), "loc_mean_m": float(loc.mean()), "loc_median_m": float(np.median(loc)),
+            "solver": records[0]["solver"] if records else "",
             "ori_mean_deg": float(ori.mean()), "ori_median_deg": float(np.median(ori)),
             "centre_mean_m": float(centre.mean())}

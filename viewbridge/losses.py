@@ -29,26 +29,40 @@ def _sample_cells(b: int, n2: int, count: int, generator, device) -> torch.Tenso
     return torch.randint(0, n2, (b, count), generator=generator, device="cpu").to(device)
 
 
+def first_occurrences(cells: torch.Tensor) -> torch.Tensor:
+    """(B, K) bool: True where a row's cell index appears for the first time (de-duplication)."""
+    order = torch.sort(cells, dim=1, stable=True)
+    new = torch.ones_like(cells, dtype=torch.bool)
+    new[:, 1:] = order.values[:, 1:] != order.values[:, :-1]
+    return torch.zeros_like(new).scatter(1, order.indices, new)
+
+
 def matching_loss(s_orig, grid_m, r, t, n: int, extent_m: float, samples: int = 1024,
-                  generator: torch.Generator | None = None, sat_valid: torch.Tensor | None = None):
+                  generator: torch.Generator | None = None, sat_valid: torch.Tensor | None = None,
+                  anchors: tuple[torch.Tensor, torch.Tensor] | None = None):
     """Bidirectional InfoNCE on the raw similarity; also returns the ground->satellite pairs.
 
+    ``anchors`` (ground cells, satellite cells), each (B, K): FG2's anchors, the sampled predicted
+    matches; each direction keeps every anchor cell once and maps it with the true pose. Without
+    them, ``samples`` uniform random cells per direction.
     ``sat_valid`` (B, N*N): satellite cells that lie on the crop (a jittered grid can leave it);
     pairs with any other satellite cell are left out."""
     b, n2, _ = s_orig.shape
-    gi = _sample_cells(b, n2, samples, generator, s_orig.device)
+    gi = _sample_cells(b, n2, samples, generator, s_orig.device) if anchors is None else anchors[0]
     q = grid_m[gi]
     p_true = torch.einsum("bji,bkj->bki", r, q - t[:, None])  # p = R^T (q - t)
     sj, ok = cell_index(p_true, n, extent_m)
     logp = F.log_softmax(s_orig, dim=2)
     g2s = -torch.gather(torch.gather(logp, 1, gi[..., None].expand(-1, -1, n2)), 2, sj[..., None])[..., 0]
-    si = _sample_cells(b, n2, samples, generator, s_orig.device)
+    si = _sample_cells(b, n2, samples, generator, s_orig.device) if anchors is None else anchors[1]
     q_true = torch.einsum("bij,bkj->bki", r, grid_m[si]) + t[:, None]
     gj, ok2 = cell_index(q_true, n, extent_m)
     logq = F.log_softmax(s_orig, dim=1)
     s2g = -torch.gather(torch.gather(logq, 2, si[:, None].expand(-1, n2, -1)), 1, gj[:, None])[:, 0]
     if sat_valid is not None:
         ok, ok2 = ok & torch.gather(sat_valid, 1, sj), ok2 & torch.gather(sat_valid, 1, si)
+    if anchors is not None:
+        ok, ok2 = ok & first_occurrences(gi), ok2 & first_occurrences(si)
     loss = 0.5 * (_masked_mean(g2s, ok) + _masked_mean(s2g, ok2))
     return loss, (gi, p_true, ok)
 

@@ -36,7 +36,8 @@ class TrainConfig:
     seed: int = 0
     vce_points: int = 100
     vce_extent_m: float = 5.0
-    match_samples: int = 1024
+    match_samples: int = 1024  # uniform anchors per direction (match_anchors: uniform)
+    match_anchors: str = "matches"  # matches: FG2's, the sampled predicted matches | uniform: random cells
     height_k: float = 100.0
     use_height_loss: bool = True
     vce_weight: float = 1.0  # the paper sums the three losses with weight 1
@@ -51,6 +52,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.lr_schedule not in ("constant", "cosine"):
             raise TrainConfigError(f"train.lr_schedule={self.lr_schedule!r}: expected constant or cosine")
+        if self.match_anchors not in ("matches", "uniform"):
+            raise TrainConfigError(f"train.match_anchors={self.match_anchors!r}: expected matches or uniform")
         if self.lr_schedule == "cosine" and not self.max_steps:
             raise TrainConfigError("train.lr_schedule=cosine decays to 0 at train.max_steps: set train.max_steps")
 
@@ -84,8 +87,9 @@ def losses(model, out: dict, batch: dict, cfg: TrainConfig, generator) -> dict:
     if shift is not None:
         half = (batch["gsd"] * batch["sat_size"])[:, None, None] / 2
         on_crop = ((core.grid_m[None] + shift[:, None]).abs() <= half).all(-1)
+    anchors = (out["match_grd"], out["match_sat"]) if cfg.match_anchors == "matches" else None
     match, pairs = matching_loss(out["s_orig"], core.grid_m, r, t, mcfg.bev_n, mcfg.extent_m,
-                                 cfg.match_samples, generator, on_crop)
+                                 cfg.match_samples, generator, on_crop, anchors)
     total = cfg.vce_weight * vce + cfg.match_weight * match
     terms = {"vce": vce, "match": match}
     if cfg.use_height_loss and "height" in batch:

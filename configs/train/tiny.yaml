@@ -11,6 +11,8 @@ model:
   refiner_hidden: 64
   matches: 256
   ransac_threshold_m: 7.1  # the paper's 2.5 m is 1.4 of its 1.78 m cells; these cells are 5.07 m
+  known_yaw: given         # the paper config solves the yaw too (FG2); these CPU configs are measured on
+                           # translation (tests/test_learning.py), and at 5 m cells a solved yaw costs steps
 train:
   epochs: 30
   lr: 1.0e-3

@@ -21,6 +21,8 @@ model:
   matches: 1024
   ransac_threshold_m: 2.5  # RANSAC inlier distance at test (suppl. D)
   feature_dim: auto        # channels of the cached DINOv2 tokens, read from the data
+  known_yaw: solve         # known orientation: solve (FG2 and the paper's FG2+: full Procrustes, yaw error
+                           # reported) | given (the true heading is handed to the solver: translation only)
 train:
   epochs: 100
   lr: 1.0e-4
@@ -30,7 +32,8 @@ train:
   seed: 0
   vce_points: 100
   vce_extent_m: 5.0
-  match_samples: 1024
+  match_anchors: matches   # InfoNCE anchors: matches (FG2: the sampled predicted matches, each cell once) | uniform
+  match_samples: 1024      # anchors per direction when match_anchors is uniform
   height_k: 100.0
   use_height_loss: true
   vce_weight: 1.0          # the paper: L = L_VCE + L_M + L_height

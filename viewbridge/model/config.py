@@ -30,6 +30,11 @@ class ModelConfig:
     matches: int = 1024  # correspondences fed to Procrustes
     ransac_threshold_m: float = 2.5  # RANSAC inlier distance (paper suppl. D: 2.5 m, 1.4 cells of its grid)
     feature_dim: int = 1024  # channels of the cached backbone tokens (ViT-L: 1024)
+    known_yaw: str = "solve"  # known orientation: solve (FG2: full Procrustes, yaw error reported) | given
+
+    def __post_init__(self):
+        if self.known_yaw not in ("solve", "given"):
+            raise ValueError(f"model.known_yaw={self.known_yaw!r}: expected solve or given")
 
     def hash(self) -> str:
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]

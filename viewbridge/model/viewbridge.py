@@ -26,7 +26,8 @@ class ViewBridge(nn.Module):
     def forward(self, grd_tokens, sat_tokens, gsd, sat_size, sample_matches: bool = False,
                 use_ransac: bool = False, generator: torch.Generator | None = None,
                 known_yaw: torch.Tensor | None = None, sat_shift_m: torch.Tensor | None = None) -> dict:
-        """``known_yaw`` (B,) degrees: the heading is given (known orientation), only t is solved.
+        """``known_yaw`` (B,) degrees: the true heading of a known-orientation batch. With
+        ``model.known_yaw: given`` only t is solved; with ``solve`` (FG2) it is not used.
         ``sat_shift_m`` (B, 2): the satellite grid's centre relative to the crop centre (training jitter)."""
         grd, height = self.ground(grd_tokens.float())
         sat = self.satellite(sat_tokens.float(), gsd.float(), sat_size.float(), sat_shift_m)
@@ -42,7 +43,8 @@ class ViewBridge(nn.Module):
         weights = torch.gather(flat, 1, idx)
         gi, si = idx // n2, idx % n2
         q, p = self.grid_m[gi], self.grid_m[si]  # ground frame (camera) and satellite frame points
-        r_known = None if known_yaw is None else rotation_matrix(torch.deg2rad(known_yaw.float()))
+        given = known_yaw is not None and self.cfg.known_yaw == "given"
+        r_known = rotation_matrix(torch.deg2rad(known_yaw.float())) if given else None
         if use_ransac:
             r, t = ransac(p.detach(), q.detach(), weights.detach(), generator=generator, r_known=r_known,
                           threshold=self.cfg.ransac_threshold_m)
