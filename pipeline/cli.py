@@ -304,12 +304,16 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path) -> None
               help="Also evaluate with RANSAC (100 x 256 pairs; inliers within model.ransac_threshold_m).")
 @click.option("--config", "config_path", default=None)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
-@click.option("--out-csv", default=None, help="split,orientation,ransac,n,loc_mean_m,loc_median_m,...")
+@click.option("--out-csv", default=None, help="split,orientation,ransac,solver,roll,n,loc_mean_m,loc_median_m,...")
 @click.option("--out", "out_dir", default=None, help="Folder for per-sample results and a picture.")
 @click.option("--dinov2", "dinov2_path", default=None,
-              help="Online backbone (as the model was trained): DINOv2 folder run on the streamed images.")
+              help="Online backbone: DINOv2 folder run on the streamed images; rotated protocols (unknown, "
+                   "20, 30) need it, as the paper rolls pixels before the backbone.")
+@click.option("--approximate-roll", is_flag=True,
+              help="Rotated protocols without --dinov2: roll the cached token columns instead (an approximation; "
+                   "rows say token-roll).")
 def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, overrides, out_csv,
-                 out_dir, dinov2_path) -> None:
+                 out_dir, dinov2_path, approximate_roll) -> None:
     """Localization errors (metres, degrees), mean and median, in the layout of the paper's tables."""
     import csv
 
@@ -324,7 +328,8 @@ def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, 
         for sp in split:
             for ori in orientation:
                 for use_ransac in ((False, True) if ransac else (False,)):
-                    summary, records = run_evaluate(manifest, sp, checkpoint, ori, use_ransac, cfg, out_dir)
+                    summary, records = run_evaluate(manifest, sp, checkpoint, ori, use_ransac, cfg, out_dir,
+                                                    approximate_roll)
                     rows.append(summary)
                     if out_dir and not rows[:-1]:
                         plot_samples(records, manifest, f"{out_dir}/samples.png")
@@ -332,8 +337,8 @@ def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, 
         raise click.ClickException(str(err)) from None
     click.echo(format_results(rows))
     if out_csv:
-        cols = ["split", "orientation", "ransac", "n", "loc_mean_m", "loc_median_m", "ori_mean_deg",
-                "ori_median_deg"]
+        cols = ["split", "orientation", "ransac", "solver", "roll", "n", "loc_mean_m", "loc_median_m",
+                "ori_mean_deg", "ori_median_deg"]
         with open(out_csv, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
             w.writeheader()

@@ -13,6 +13,7 @@ already consumed.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import math
 import os
@@ -69,6 +70,26 @@ class StreamConfig:
     allow_unsafe: bool = False
     decode_threads: int = 1  # decode a batch's samples in threads (OpenCV releases the GIL)
     verify: str = "once"  # local shards: "once" (re-hash only when changed) | "always"
+    headings: str = "random"  # random: drawn per (seed, epoch, key) | frozen: frozen_heading_change(key, orientation)
+
+    def __post_init__(self):
+        """Refuse argument values the stream cannot honour, saying what is allowed."""
+        checks = (
+            (_positive_int(self.batch_size), f"batch_size={self.batch_size!r}: expected an integer >= 1"),
+            (_positive_int(self.decode_threads), f"decode_threads={self.decode_threads!r}: expected an integer >= 1"),
+            (_positive_int(self.shuffle_buffer), f"shuffle_buffer={self.shuffle_buffer!r}: expected an integer >= 1"),
+            (self.verify in ("once", "always"), f"verify={self.verify!r}: expected 'once' or 'always'"),
+            (self.even in ("pad", "drop"), f"even={self.even!r}: expected 'pad' or 'drop'"),
+            (self.headings in ("random", "frozen"), f"headings={self.headings!r}: expected 'random' or 'frozen'"),
+        )
+        for ok, message in checks:
+            if not ok:
+                raise StreamError(message)
+        yaw_limit(self.orientation)
+
+
+def _positive_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
 
 @dataclass
@@ -86,10 +107,26 @@ def yaw_limit(orientation: str) -> float:
     if orientation == "unknown":
         return 180.0
     try:
-        return float(orientation)
+        limit = float(orientation)
     except ValueError:
+        limit = math.nan
+    if not 0 < limit <= 180:  # also refuses nan and inf
         raise StreamError(f"orientation {orientation!r}: expected known, unknown or a limit in "
-                          "degrees such as 20 or 30") from None
+                          "degrees in (0, 180] such as 20 or 30")
+    return limit
+
+
+def frozen_heading_change(key: str, orientation: str) -> float:
+    """The frozen test-time heading change (degrees) of sample ``key`` under a protocol.
+
+    Every run and every user gets the same value: ``u`` is the first 8 bytes of
+    ``sha256("<orientation>:<key>")`` as a fraction of 2**64, and the change is uniform in
+    ``[-limit, limit)``: +-180 deg for ``unknown``, +-20 / +-30 deg for ``20`` / ``30``.
+    """
+    limit = yaw_limit(orientation)
+    digest = hashlib.sha256(f"{orientation}:{key}".encode()).digest()
+    u = int.from_bytes(digest[:8], "big") / 2**64
+    return (2 * u - 1) * limit
 
 
 def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]:
@@ -197,11 +234,14 @@ def resume_point(batches_done: int, counts: list[int]) -> tuple[list[int], int]:
 
 def dist_info(rank: int | None, world: int | None) -> tuple[int, int]:
     """Rank and world size from arguments, torch.distributed, or RANK/WORLD_SIZE."""
-    if rank is not None and world is not None:
-        return rank, world
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        return torch.distributed.get_rank(), torch.distributed.get_world_size()
-    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    if rank is None or world is None:
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
+        else:
+            rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    if not _positive_int(world) or not (isinstance(rank, int) and not isinstance(rank, bool) and 0 <= rank < world):
+        raise StreamError(f"rank={rank!r}, world_size={world!r}: expected integers with 0 <= rank < world_size")
+    return rank, world
 
 
 class _Opener:
@@ -366,27 +406,34 @@ def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epo
             scale = f"{f}.scale.npy"
             if scale in raw:
                 out[f] = decode_tokens(out[f], decode_member(scale, raw[scale])).astype(np.float16)
-    limit = yaw_limit(config.orientation)
     yaw = float(meta["yaw"])
-    if limit > 0:
-        rng = np.random.default_rng(
-            [config.seed, epoch, int.from_bytes(item["key"].encode()[:16].ljust(16, b"\0"), "big") % 2**63])
-        yaw = roll_views(out, meta, rng, limit)
+    if yaw_limit(config.orientation) > 0:
+        yaw = roll_views(out, meta, config, epoch)
     out["yaw"] = yaw
     return out
 
 
-def roll_views(sample: dict, meta: dict, rng: np.random.Generator, limit: float) -> float:
-    """Roll the panorama and/or its token columns by one random heading; returns the new yaw.
+def roll_columns(key: str, config: StreamConfig, epoch: int, units: int) -> int:
+    """Columns (of ``units`` per turn) to roll sample ``key`` by: a frozen test heading, or a
+    random one drawn from (seed, epoch, key)."""
+    limit = yaw_limit(config.orientation)
+    if config.headings == "frozen":
+        return int(round(-frozen_heading_change(key, config.orientation) / 360 * units))
+    rng = np.random.default_rng([config.seed, epoch, int.from_bytes(key.encode()[:16].ljust(16, b"\0"), "big") % 2**63])
+    if limit >= 180:
+        return int(rng.integers(units))
+    return int(round(-rng.uniform(-limit, limit) / 360 * units))
 
-    With cached features the heading is quantised to whole token columns (360 / w_tok degrees).
+
+def roll_views(sample: dict, meta: dict, config: StreamConfig, epoch: int) -> float:
+    """Roll the panorama and/or its token columns by one heading change; returns the new yaw.
+
+    With cached features the heading is quantised to whole token columns (360 / w_tok degrees) and
+    the tokens are those of the unrolled image (an approximation); a panorama alone rolls by pixels.
     """
     width = meta["pano_width"]
     units = sample["grd_dino"].shape[1] if "grd_dino" in sample else width
-    if limit >= 180:
-        shift = int(rng.integers(units))
-    else:
-        shift = int(round(-rng.uniform(-limit, limit) / 360 * units))
+    shift = roll_columns(sample["key"], config, epoch, units)
     if "grd_dino" in sample:
         sample["grd_dino"] = np.roll(sample["grd_dino"], shift, axis=1)
     if "pano" in sample:
@@ -521,14 +568,17 @@ def open_stream(manifest_url: str, split: str, fields=("pano", "sat", "meta"), b
                 orientation: str = "known", rank: int | None = None, world_size: int | None = None,
                 even: str = "pad", cache_dir: str | None = None, cache_bytes: int | None = None,
                 shuffle_buffer: int = 256, allow_unsafe: bool = False,
-                decode_threads: int = 1, verify: str = "once") -> StreamLoader:
+                decode_threads: int = 1, verify: str = "once", headings: str = "random") -> StreamLoader:
     """A resumable, distributed-aware stream of batches over one split of a prepared dataset.
 
     ``num_workers`` DataLoader processes split the rank's samples; ``decode_threads`` decode a
     batch in threads inside each process, which avoids copying decoded images between processes
-    (often the faster way to use a few cores).
+    (often the faster way to use a few cores). ``headings="frozen"`` gives every sample of an
+    ``unknown`` / ``20`` / ``30`` stream its fixed test heading (:func:`frozen_heading_change`).
     """
-    config = StreamConfig(manifest_url, split, tuple(fields), batch_size, shuffle, seed,
-                          str(orientation), even, shuffle_buffer, cache_dir, cache_bytes, allow_unsafe,
-                          decode_threads, verify)
+    config = StreamConfig(manifest_url=manifest_url, split=split, fields=tuple(fields), batch_size=batch_size,
+                          shuffle=shuffle, seed=seed, orientation=str(orientation), even=even,
+                          shuffle_buffer=shuffle_buffer, cache_dir=cache_dir, cache_bytes=cache_bytes,
+                          allow_unsafe=allow_unsafe, decode_threads=decode_threads, verify=verify,
+                          headings=headings)
     return StreamLoader(config, epoch, num_workers, rank, world_size)

@@ -29,7 +29,8 @@ def train_config(path: str, overrides: tuple[str, ...]) -> dict:
 def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, orientation=None,
             distributed: bool = False):
     """The split's stream. ``stream.batch_size`` is the batch over all ranks: a distributed
-    (training) stream reads this rank's share in batches of batch_size / world size."""
+    (training) stream reads this rank's share in batches of batch_size / world size. Training
+    draws random headings; validation and evaluation (``shuffle=False``) use the frozen ones."""
     s = cfg["stream"]
     rank, world = dist_info(None, None) if distributed else (0, 1)
     if s["batch_size"] % world:
@@ -38,7 +39,8 @@ def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, 
     return open_stream(manifest, split, fields=fields, batch_size=s["batch_size"] // world, shuffle=shuffle,
                        seed=cfg["train"]["seed"], num_workers=s["num_workers"],
                        orientation=str(orientation or s["orientation"]), shuffle_buffer=s["shuffle_buffer"],
-                       decode_threads=s["decode_threads"], rank=rank, world_size=world)
+                       decode_threads=s["decode_threads"], rank=rank, world_size=world,
+                       headings="random" if shuffle else "frozen")
 
 
 def check_inputs(manifest: dict, split: str, cfg: dict, fields=FIELDS) -> tuple[str, ...]:
@@ -71,7 +73,7 @@ def check_height_supervision(manifest: dict, cfg: dict) -> None:
                           "or train without them (--set train.use_height_loss=false)")
 
 
-def _inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, orientation=None,
+def model_inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, orientation=None,
             distributed: bool = False):
     """The stream the model reads: cached tokens, or images turned into tokens by the online backbone."""
     loader = _stream(manifest, split, cfg, shuffle, fields, orientation, distributed)
@@ -90,7 +92,7 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
     fields = check_inputs(manifest, split, cfg)
     check_height_supervision(manifest, cfg)
     tc = TrainConfig(**cfg["train"], known_orientation=cfg["stream"]["orientation"] == "known")  # before any stream
-    loader = _inputs(manifest_url, split, cfg, True, fields, distributed=True)
+    loader = model_inputs(manifest_url, split, cfg, True, fields, distributed=True)
     model_cfg = dict(cfg["model"])
     if model_cfg["feature_dim"] == "auto":
         if cfg["backbone"]["source"] == "online":
@@ -102,24 +104,43 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
     val_split = cfg["stream"]["val_split"]
     if val_split == "auto":
         val_split = split.replace("/train", "/val")
-    val = _inputs(manifest_url, val_split, cfg, False, fields) if val_split not in (split, "none") else None
+    val = model_inputs(manifest_url, val_split, cfg, False, fields) if val_split not in (split, "none") else None
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "config.json").write_text(json.dumps({"manifest": manifest_url, "split": split, **cfg},
                                                       indent=1))
     return train(tc, loader, out, val, log=log)
 
 
+def roll_method(orientation: str, cfg: dict, approximate_roll: bool) -> str:
+    """How a rotated evaluation turns the panorama: ``none`` (known), ``pixel`` (DINOv2 runs on the
+    pixel-rolled panorama, as the paper) or ``token-roll`` (cached token columns, an approximation
+    allowed only with ``approximate_roll``)."""
+    if orientation == "known":
+        return "none"
+    if cfg["backbone"]["source"] == "online":
+        return "pixel"
+    if not approximate_roll:
+        raise StreamError(f"orientation {orientation}: the paper rolls the panorama's pixels before DINOv2, so this "
+                          "evaluation needs the backbone's weights (--dinov2 DIR). Rolling the cached token "
+                          "columns instead is an approximation: pass --approximate-roll to accept it (rows "
+                          "are then marked token-roll)")
+    return "token-roll"
+
+
 def run_evaluate(manifest_url: str, split: str, checkpoint: str, orientation: str, ransac: bool,
-                 cfg: dict, out_dir: str | None) -> tuple[dict, list[dict]]:
+                 cfg: dict, out_dir: str | None, approximate_roll: bool = False) -> tuple[dict, list[dict]]:
     from pipeline.manifest import load_manifest
 
     keep_freed_memory()
+    roll = roll_method(orientation, cfg, approximate_roll)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model, _ = load_model(checkpoint, device)
     fields = check_inputs(load_manifest(manifest_url), split, cfg, ("grd_dino", "sat_dino", "meta"))
-    loader = _inputs(manifest_url, split, cfg, False, fields, orientation)
+    loader = model_inputs(manifest_url, split, cfg, False, fields, orientation)
     records = evaluate_loader(model, loader, device, use_ransac=ransac, known_orientation=orientation == "known")
-    summary = {"split": split, "orientation": orientation, "ransac": ransac, **summarize(records)}
+    for r in records:
+        r["roll"] = roll
+    summary = {"split": split, "orientation": orientation, "ransac": ransac, "roll": roll, **summarize(records)}
     if out_dir:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         name = f"{split.replace('/', '_')}_{orientation}{'_ransac' if ransac else ''}"
@@ -129,15 +150,17 @@ def run_evaluate(manifest_url: str, split: str, checkpoint: str, orientation: st
 
 def format_results(rows: list[dict]) -> str:
     """The layout of the paper's Tab. 1-2: localization (m) and orientation (deg), mean / median."""
-    lines = [f"{'split':<18} {'orient.':<8} {'RANSAC':<6} {'n':>5} | {'loc mean':>8} {'median':>7} | "
-             f"{'ori mean':>8} {'median':>7} | {'centre':>6}"]
+    lines = [f"{'split':<18} {'orient.':<8} {'RANSAC':<6} {'solver':<6} {'roll':<10} {'n':>5} | {'loc mean':>8} "
+             f"{'median':>7} | {'ori mean':>8} {'median':>7} | {'centre':>6}"]
     for r in rows:
-        known = r["orientation"] == "known"
-        ori = ("       -", "      -") if known else (f"{r['ori_mean_deg']:8.2f}", f"{r['ori_median_deg']:7.2f}")
-        lines.append(f"{r['split']:<18} {r['orientation']:<8} {'yes' if r['ransac'] else 'no':<6} {r['n']:>5} | "
-                     f"{r['loc_mean_m']:8.2f} {r['loc_median_m']:7.2f} | {ori[0]} {ori[1]} | "
+        given = r["solver"] == "given"
+        ori = ("       -", "      -") if given else (f"{r['ori_mean_deg']:8.2f}", f"{r['ori_median_deg']:7.2f}")
+        lines.append(f"{r['split']:<18} {r['orientation']:<8} {'yes' if r['ransac'] else 'no':<6} {r['solver']:<6} "
+                     f"{r['roll']:<10} {r['n']:>5} | {r['loc_mean_m']:8.2f} {r['loc_median_m']:7.2f} | {ori[0]} {ori[1]} | "
                      f"{r['centre_mean_m']:6.2f}")
     lines.append("centre: mean error of predicting the crop centre (a reference, not a method)")
+    lines.append("solver given: the true heading was given (translation only); roll token-roll: cached token "
+                 "columns rolled, an approximation of the paper's pixel roll; rotated headings are frozen per key")
     return "\n".join(lines)
 
 

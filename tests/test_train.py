@@ -7,11 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from pipeline.stream import StreamError, open_stream
-from pipeline.training import run_train, train_config
+from pipeline.training import run_evaluate, run_train, train_config
 from tests.conftest import model_config, run_prepare
 from viewbridge.train import CheckpointError, TrainConfig, TrainConfigError, learning_rate
 
@@ -160,12 +161,90 @@ def test_cli_train_then_evaluate(featured, tmp_path):
                           "--orientation", "known", "--orientation", "unknown", "--ransac",
                           "--out-csv", str(out_csv), "--out", str(tmp_path / "eval")],
                          capture_output=True, text=True, timeout=600)
+    assert run.returncode == 1 and "--approximate-roll" in run.stderr  # unknown needs --dinov2 or the flag
+    run = subprocess.run([PIPELINE, "evaluate", "--manifest", manifest, "--checkpoint", ckpt,
+                          "--config", TINY, "--split", "same_area/test", "--split", "cross_area/test",
+                          "--orientation", "known", "--orientation", "unknown", "--ransac", "--approximate-roll",
+                          "--out-csv", str(out_csv), "--out", str(tmp_path / "eval")],
+                         capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
     rows = list(csv.DictReader(open(out_csv)))
-    assert len(rows) == 8 and list(rows[0]) == ["split", "orientation", "ransac", "n", "loc_mean_m",
+    assert len(rows) == 8 and list(rows[0]) == ["split", "orientation", "ransac", "solver", "roll", "n", "loc_mean_m",
                                                 "loc_median_m", "ori_mean_deg", "ori_median_deg"]
-    assert "loc mean" in run.stdout and (tmp_path / "eval" / "samples.png").is_file()
+    assert {(r["orientation"], r["solver"], r["roll"]) for r in rows} == {("known", "given", "none"),
+                                                                         ("unknown", "solve", "token-roll")}
+    assert "loc mean" in run.stdout and "token-roll" in run.stdout
+    assert (tmp_path / "eval" / "samples.png").is_file()
     assert len(list((tmp_path / "eval").glob("*.parquet"))) == 8
+
+
+def test_known_orientation_solver_solve_reports_yaw_and_given_keeps_it(featured, tmp_path):
+    """model.known_yaw: solve (FG2) fits the full pose for north-aligned input and reports its yaw
+    error; given hands the true heading to the solver (no yaw error, as before)."""
+    manifest = str(featured / "manifest.json")
+    steps = ("train.max_steps=6", "stream.batch_size=4")
+    for solver in ("solve", "given"):
+        cfg = train_config(TINY, (*steps, f"model.known_yaw={solver}"))
+        run_train(manifest, "same_area/train", cfg, tmp_path / solver, log=lambda *_: None)
+        summary, records = run_evaluate(manifest, "same_area/test", str(tmp_path / solver / "last.pt"), "known",
+                                        False, cfg, None)
+        assert summary["solver"] == solver and summary["roll"] == "none"
+        if solver == "solve":
+            assert summary["ori_mean_deg"] > 0.01  # a solved yaw of a briefly trained model is never exact
+        else:
+            assert all(r["yaw_err_deg"] < 1e-3 for r in records)
+
+
+def test_rotated_evaluation_runs_dinov2_on_the_pixel_rolled_panorama(featured, tiny_models, tmp_path):
+    """Frozen per-key headings; DINOv2 on the rolled pixels (the paper); refused without weights."""
+    from pipeline.models import load_dinov2
+    from pipeline.stages.features import tensor_input, token_map
+    from pipeline.stream import frozen_heading_change
+    from pipeline.training import model_inputs
+    from viewbridge import geometry
+
+    manifest = str(featured / "manifest.json")
+    run_train(manifest, "same_area/train", train_config(TINY, ("train.max_steps=2",)), tmp_path / "run",
+              log=lambda *_: None)
+    ckpt = str(tmp_path / "run" / "last.pt")
+    with pytest.raises(StreamError, match="--dinov2 DIR.*--approximate-roll"):
+        run_evaluate(manifest, "same_area/test", ckpt, "unknown", False, train_config(TINY, ()), None)
+    online = train_config(TINY, ("backbone.source=online", f"backbone.weights={tiny_models['dinov2']}",
+                                 "backbone.pano_input=[126,252]", "backbone.sat_input=[126,126]",
+                                 "stream.batch_size=4"))
+    batch = next(iter(model_inputs(manifest, "same_area/test", online, False, ("pano", "sat", "meta"), "unknown")))
+    stored = next(iter(open_stream(manifest, "same_area/test", fields=("pano", "meta"), batch_size=4, shuffle=False)))
+    assert batch["key"] == stored["key"]
+    dinov2 = load_dinov2(tiny_models["dinov2"], "cpu", "float32")
+    for i, key in enumerate(batch["key"]):
+        pano = stored["pano"][i].numpy()
+        width = pano.shape[1]
+        change = frozen_heading_change(key, "unknown")
+        assert abs(geometry.wrap_degrees(float(batch["yaw"][i]) - change)) <= 180 / width + 1e-4
+        shift = geometry.roll_columns_for_yaw(-change, width)  # the columns that turn north by `change`
+        rolled = torch.from_numpy(np.roll(pano, shift, axis=1))[None]
+        with torch.no_grad():
+            direct = token_map(dinov2, tensor_input(rolled, (126, 252), "none"))[0]
+        torch.testing.assert_close(batch["grd_dino"][i].float(), direct.float(), rtol=2e-3, atol=2e-3)
+    first = run_evaluate(manifest, "same_area/test", ckpt, "unknown", True, online, None)
+    again = run_evaluate(manifest, "same_area/test", ckpt, "unknown", True, online, None)
+    assert first == again and first[0]["roll"] == "pixel"
+    approx, records = run_evaluate(manifest, "same_area/test", ckpt, "20", False, train_config(TINY, ()), None,
+                                   approximate_roll=True)
+    assert approx["roll"] == "token-roll" and all(r["roll"] == "token-roll" for r in records)
+    assert all(abs(r["true_yaw"]) <= 20 + 360 / 18 / 2 for r in records)  # +-20 deg, whole token columns
+
+
+def test_frozen_headings_are_uniform_in_the_protocol_range():
+    from pipeline.stream import frozen_heading_change
+
+    keys = [f"City_{i:05d}" for i in range(4000)]
+    for orientation, limit in (("unknown", 180), ("20", 20), ("30", 30)):
+        values = np.array([frozen_heading_change(k, orientation) for k in keys])
+        assert values.min() >= -limit and values.max() < limit
+        counts = np.histogram(values, bins=8, range=(-limit, limit))[0]
+        assert counts.min() > 0.8 * len(keys) / 8  # uniform
+    assert frozen_heading_change("City_00001", "unknown") == frozen_heading_change("City_00001", "unknown")
 
 
 
