@@ -156,8 +156,8 @@ def format_results(rows: list[dict]) -> str:
         given = r["solver"] == "given"
         ori = ("       -", "      -") if given else (f"{r['ori_mean_deg']:8.2f}", f"{r['ori_median_deg']:7.2f}")
         lines.append(f"{r['split']:<18} {r['orientation']:<8} {'yes' if r['ransac'] else 'no':<6} {r['solver']:<6} "
-                     f"{r['roll']:<10} {r['n']:>5} | {r['loc_mean_m']:8.2f} {r['loc_median_m']:7.2f} | {ori[0]} {ori[1]} | "
-                     f"{r['centre_mean_m']:6.2f}")
+                     f"{r['roll']:<10} {r['n']:>5} | {r['loc_mean_m']:8.2f} {r['loc_median_m']:7.2f} | "
+                     f"{ori[0]} {ori[1]} | {r['centre_mean_m']:6.2f}")
     lines.append("centre: mean error of predicting the crop centre (a reference, not a method)")
     lines.append("solver given: the true heading was given (translation only); roll token-roll: cached token "
                  "columns rolled, an approximation of the paper's pixel roll; rotated headings are frozen per key")
