@@ -1,7 +1,7 @@
 """Model benchmarks: training samples/s and inference latency of the paper configuration on this
 machine, with cached features against an online backbone, in one run.
 
-    .venv/bin/python bench/model.py [--batch 2] [--steps 3]
+    .venv/bin/python bench/model.py [--batch 1] [--steps 3]
 
 Cached: DINOv2-L-shaped tokens (51 x 102 and 45 x 45, 1024-d) as the stream delivers them. Online:
 the same step preceded by a backbone forward on both images (DINOv2-small architecture with
@@ -17,6 +17,7 @@ import time
 import torch
 from transformers import Dinov2Config, Dinov2Model
 
+from pipeline.training import train_config
 from viewbridge import geometry
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
@@ -38,13 +39,14 @@ def batch(b: int, device: str) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--online-size", default="322x644")
     ap.add_argument("--online-arch", default="small", choices=sorted(ARCH))
     args = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    cfg = TrainConfig(model=ModelConfig())  # the paper configuration
+    section = train_config(None, ())  # configs/train/vigor.yaml: the paper configuration
+    cfg = TrainConfig(**section["train"], model=ModelConfig.from_section(section["model"], 1024))
     model = ViewBridge(cfg.model).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     g = torch.Generator().manual_seed(0)
@@ -70,7 +72,9 @@ def main() -> None:
             torch.cuda.synchronize()
         return (time.perf_counter() - start) / n
 
+    rss_before = peak_rss_gb()
     cached = timed(lambda: step(False), args.steps)
+    step_peak = peak_rss_gb()
     online = timed(lambda: step(True), max(args.steps - 1, 1))
     model.eval()
     with torch.no_grad():
@@ -84,6 +88,14 @@ def main() -> None:
     print(f"training, online backbone ({args.online_arch} at {args.online_size}): {args.batch / online:.3f} samples/s "
           f"({online:.2f} s/step); cached is {online / cached:.2f}x faster")
     print(f"inference latency, batch 1: {infer * 1e3:.0f} ms; with RANSAC {infer_r * 1e3:.0f} ms")
+    print(f"peak resident memory: {rss_before:.2f} GB before the first step, {step_peak:.2f} GB after the "
+          f"training steps at batch {args.batch} (run --batch 1 and --batch 2 for the per-sample slope)")
+
+
+def peak_rss_gb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
 if __name__ == "__main__":

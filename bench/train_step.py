@@ -45,7 +45,7 @@ def measure(config: str, steps: int, keep: bool, threads: int) -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     cfg = train_config(config, ())
-    model_cfg = ModelConfig(**{**cfg["model"], "feature_dim": 32})
+    model_cfg = ModelConfig.from_section(cfg["model"], 32)
     tc = TrainConfig(**cfg["train"], model=model_cfg, known_orientation=True)
     model = ViewBridge(model_cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr)

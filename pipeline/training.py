@@ -93,14 +93,14 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
     check_height_supervision(manifest, cfg)
     tc = TrainConfig(**cfg["train"], known_orientation=cfg["stream"]["orientation"] == "known")  # before any stream
     loader = model_inputs(manifest_url, split, cfg, True, fields, distributed=True)
-    model_cfg = dict(cfg["model"])
-    if model_cfg["feature_dim"] == "auto":
+    feature_dim = cfg["model"]["feature_dim"]
+    if feature_dim == "auto":
         if cfg["backbone"]["source"] == "online":
-            model_cfg["feature_dim"] = loader.feature_dim
+            feature_dim = loader.feature_dim
         else:
             first = next(iter(_stream(manifest_url, split, cfg, shuffle=False, fields=("grd_dino", "meta"))))
-            model_cfg["feature_dim"] = int(first["grd_dino"].shape[-1])
-    tc = replace(tc, model=ModelConfig(**model_cfg))
+            feature_dim = int(first["grd_dino"].shape[-1])
+    tc = replace(tc, model=ModelConfig.from_section(cfg["model"], feature_dim))
     val_split = cfg["stream"]["val_split"]
     if val_split == "auto":
         val_split = split.replace("/train", "/val")

@@ -4,6 +4,8 @@ model:
   bev_n: 15
   layers: 2
   d_model: 32
+  ffn_dim: 0               # twice d_model
+  head: mlp                # small MLP heads: the paper config's FG2 heads are 11 M parameters
   heads: 2
   points: 2
   desc_dim: 32

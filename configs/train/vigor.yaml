@@ -6,10 +6,14 @@ model:
   z_min: -10.0
   z_max: 10.0
   layers: 6
-  d_model: 128
+  d_model: auto            # FG2: the BEV queries keep the DINOv2 width (1024 for ViT-L/14)
+  ffn_dim: auto            # FG2: FFN hidden = d_model (1024); 0 = twice d_model
   heads: 8
   points: 4
   desc_dim: 128
+  head: fg2                # FG2's per-view heads: residual conv blocks -> linear-attention transformer -> L2
+  head_channels: [512, 256, 128]
+  head_layers: 3
   tau: 0.1
   surface: accumulated     # accumulated | weighted | max (supplementary "detailed ablation")
   refiner: true

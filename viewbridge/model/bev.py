@@ -10,6 +10,7 @@ from torch import nn
 from viewbridge import geometry
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.deformable import DeformableAttention
+from viewbridge.model.descriptor_head import FG2DescriptorHead
 
 
 def voxel_references(cfg: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -27,6 +28,24 @@ def voxel_references(cfg: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
     el = np.degrees(np.arctan2(up, np.hypot(east, north) + 1e-6))
     x, y = geometry.angles_to_pano_pixel(az, el, 1.0, 1.0)
     return torch.tensor(np.stack([x, y], -1), dtype=torch.float32), torch.tensor(z, dtype=torch.float32)
+
+
+class UnitDescriptors(nn.Module):
+    """An MLP head whose outputs are L2-normalised."""
+
+    def __init__(self, mlp: nn.Module):
+        super().__init__()
+        self.mlp = mlp
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.mlp(x), dim=-1)
+
+
+def descriptor_head(cfg: ModelConfig, c_in: int, mlp: nn.Module) -> nn.Module:
+    """A view's descriptor head: the config's MLP, or FG2's conv + linear-attention head."""
+    if cfg.head == "fg2":
+        return FG2DescriptorHead(c_in, cfg.bev_n, cfg.head_channels, cfg.desc_dim, cfg.head_layers, cfg.heads)
+    return UnitDescriptors(mlp)
 
 
 class SurfaceModel(nn.Module):
@@ -75,7 +94,8 @@ class GroundLayer(nn.Module):
         self.cross_attn = DeformableAttention(d, cfg.heads, cfg.heights, cfg.points, wrap_x=True)
         self.surface = SurfaceModel(d, cfg.surface, heights)
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
-        self.ffn = nn.Sequential(nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
+        hidden = cfg.ffn_dim or 2 * d
+        self.ffn = nn.Sequential(nn.Linear(d, hidden), nn.GELU(), nn.Linear(hidden, d))
         self.n = cfg.bev_n
 
     def forward(self, q, pos, bev_ref, voxel_ref, pano):
@@ -102,8 +122,8 @@ class GroundBEV(nn.Module):
         # tokens enter at unit scale: otherwise the learned queries swamp the panorama's content
         self.input = nn.Sequential(nn.LayerNorm(cfg.feature_dim), nn.Linear(cfg.feature_dim, cfg.d_model))
         self.layers = nn.ModuleList(GroundLayer(cfg, heights) for _ in range(cfg.layers))
-        self.head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
-                                  nn.Linear(cfg.d_model, cfg.desc_dim))
+        self.head = descriptor_head(cfg, cfg.d_model, nn.Sequential(
+            nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(), nn.Linear(cfg.d_model, cfg.desc_dim)))
 
     def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """tokens (B, h, w, C) -> descriptors (B, N*N, c) and surface heights (B, N*N)."""
@@ -112,7 +132,7 @@ class GroundBEV(nn.Module):
         height = None
         for layer in self.layers:
             q, height = layer(q, self.pos, self.bev_ref, self.voxel_ref, pano)
-        return F.normalize(self.head(q), dim=-1), height
+        return self.head(q), height
 
 
 class SatelliteBEV(nn.Module):
@@ -122,9 +142,9 @@ class SatelliteBEV(nn.Module):
         super().__init__()
         self.register_buffer("grid_m", torch.tensor(geometry.bev_grid(cfg.bev_n, cfg.extent_m),
                                                     dtype=torch.float32).view(-1, 2))
-        self.proj = nn.Sequential(nn.LayerNorm(cfg.feature_dim), nn.Linear(cfg.feature_dim, cfg.d_model), nn.GELU(),
-                                  nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
-                                  nn.Linear(cfg.d_model, cfg.desc_dim))
+        self.proj = descriptor_head(cfg, cfg.feature_dim, nn.Sequential(
+            nn.LayerNorm(cfg.feature_dim), nn.Linear(cfg.feature_dim, cfg.d_model), nn.GELU(),
+            nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(), nn.Linear(cfg.d_model, cfg.desc_dim)))
 
     def forward(self, tokens: torch.Tensor, gsd: torch.Tensor, sat_size: torch.Tensor,
                 shift_m: torch.Tensor | None = None) -> torch.Tensor:
@@ -136,4 +156,4 @@ class SatelliteBEV(nn.Module):
         y = 0.5 - grid[..., 1] / extent
         loc = torch.stack([x, y], -1)[:, :, None]  # (B, N*N, 1, 2)
         sampled = F.grid_sample(tokens.permute(0, 3, 1, 2), loc * 2 - 1, align_corners=False)
-        return F.normalize(self.proj(sampled[..., 0].transpose(1, 2)), dim=-1)
+        return self.proj(sampled[..., 0].transpose(1, 2))

@@ -31,10 +31,30 @@ class ModelConfig:
     ransac_threshold_m: float = 2.5  # RANSAC inlier distance (paper suppl. D: 2.5 m, 1.4 cells of its grid)
     feature_dim: int = 1024  # channels of the cached backbone tokens (ViT-L: 1024)
     known_yaw: str = "solve"  # known orientation: solve (FG2: full Procrustes, yaw error reported) | given
+    ffn_dim: int = 0  # hidden width of the encoder's FFN; 0: twice d_model
+    head: str = "mlp"  # descriptor heads: mlp | fg2 (residual conv blocks + linear-attention transformer)
+    head_channels: tuple[int, ...] = (512, 256, 128)  # fg2: widths of the conv blocks before the attention
+    head_layers: int = 3  # fg2: linear-attention layers
 
     def __post_init__(self):
         if self.known_yaw not in ("solve", "given"):
             raise ValueError(f"model.known_yaw={self.known_yaw!r}: expected solve or given")
+        if self.head not in ("mlp", "fg2"):
+            raise ValueError(f"model.head={self.head!r}: expected mlp or fg2")
+        self.head_channels = tuple(int(c) for c in self.head_channels)
+
+    @classmethod
+    def from_section(cls, section: dict, feature_dim: int) -> ModelConfig:
+        """The config of a ``model:`` section whose ``auto`` widths follow the backbone's
+        ``feature_dim``: ``d_model: auto`` is the feature width (FG2), ``ffn_dim: auto`` is d_model."""
+        values = dict(section)
+        if values.get("feature_dim", "auto") == "auto":
+            values["feature_dim"] = feature_dim
+        if values.get("d_model") == "auto":
+            values["d_model"] = values["feature_dim"]
+        if values.get("ffn_dim") == "auto":
+            values["ffn_dim"] = values["d_model"]
+        return cls(**values)
 
     def hash(self) -> str:
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
