@@ -135,3 +135,15 @@ def test_partial_download_prepares_what_is_there(world_copy, tmp_path):
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert manifest["splits"]["cross_area/test"] == []
     assert manifest["source"]["missing_cities"] == ["SanFrancisco", "Chicago"]
+
+
+def test_label_files_with_a_bom_and_crlf_lose_nothing(vigor_world, world_copy):
+    """Real label files come with a UTF-8 byte-order mark, CRLF line ends and trailing blanks: the
+    source index is the same as from the clean files (no panorama 'missing', no role changed)."""
+    clean = read_vigor(str(vigor_world), "auto")
+    for path in sorted((world_copy / LABELS).rglob("*.txt")):
+        text = path.read_text()
+        path.write_bytes(b"\xef\xbb\xbf" + "\r\n".join(line + "  " for line in text.split("\n")).encode() + b"\r\n")
+    dirty = read_vigor(str(world_copy), "auto")
+    assert not dirty.quarantine and len(dirty.samples) == len(clean.samples) == 32
+    assert [(s.key, s.roles) for s in dirty.samples] == [(s.key, s.roles) for s in clean.samples]

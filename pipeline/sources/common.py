@@ -39,3 +39,11 @@ def file_names(fs, folder: str) -> set[str]:
     if not fs.isdir(folder):
         return set()
     return {p.rsplit("/", 1)[-1] for p in fs.ls(folder, detail=False)}
+
+
+def read_label_text(fs, path: str) -> str:
+    """A label file's text as real files come: UTF-8 with or without a byte-order mark (which would
+    otherwise glue itself to the first name), CRLF or LF line ends; undecodable bytes are replaced
+    so the line that holds them fails to parse and is quarantined with its file and line."""
+    with fs.open(path, "rb") as f:
+        return f.read().decode("utf-8-sig", errors="replace")

@@ -17,7 +17,7 @@ import hashlib
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles
+from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles, read_label_text
 from pipeline.sources.vigor import LayoutError, SourceIndex, _join
 
 CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
@@ -74,8 +74,7 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
             path = _join(split_folder, f"{name}.txt")
             if not fs.isfile(path):
                 continue
-            with fs.open(path, "rb") as f:
-                text = f.read().decode("utf-8", errors="replace")
+            text = read_label_text(fs, path)
             fingerprint.update(path.encode() + hashlib.sha256(text.encode()).digest())
             seen = set()
             for lineno, line in enumerate(text.splitlines(), 1):

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles
+from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles, read_label_text
 from viewbridge import geometry
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
@@ -64,8 +64,7 @@ def _read_label_file(fs, folder: str, name: str) -> tuple[str, list[str]] | None
     for candidate in (f"{name}__corrected.txt", f"{name}.txt"):
         path = _join(folder, candidate)
         if fs.isfile(path):
-            with fs.open(path, "rb") as f:
-                return path, f.read().decode("utf-8", errors="replace").splitlines()
+            return path, read_label_text(fs, path).splitlines()
     return None
 
 
