@@ -8,6 +8,7 @@ shard whose marker matches the config hash and redoes the rest. The manifest is 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -25,6 +26,7 @@ from pipeline import manifest as manifest_mod
 from pipeline import models
 from pipeline.config import MODEL_STAGES, config_hash, stage_hash
 from pipeline.model_stages import build_model_shard
+from pipeline.output_guard import check_not_foreign, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.sample_builder import BUILDERS, quarantine_from, sample_json
 from pipeline.shards import write_json_atomic, write_tar
@@ -86,6 +88,10 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
         except BadInput as err:
             quarantine.append({**quarantine_from(sample, err).__dict__, "stage": IMAGES})
             continue
+        except Exception as err:  # noqa: BLE001 - one sample's failure never stops the job: it is reported
+            detail = f"{sample.pano_path} / {sample.sat_path}: {type(err).__name__}: {err}"
+            quarantine.append({**quarantine_from(sample, BadInput("sample_error", detail)).__dict__, "stage": IMAGES})
+            continue
         row["shard"] = url
         meta = sample_json(row)
         members.append((f"{sample.key}.json", meta))
@@ -103,19 +109,37 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
     return marker
 
 
-def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str) -> dict | None:
-    """The shard's marker if it is complete and made with this config, else None."""
-    path = marker_path(out, stage, plan)
-    if not path.is_file():
+def read_marker(path: Path) -> dict | None:
+    """A commit marker, or None when it is missing or not a marker (garbage means not committed)."""
+    try:
+        marker = json.loads(path.read_text())
+    except (OSError, ValueError):
         return None
-    marker = json.loads(path.read_text())
-    if marker.get("config_hash") != chash:
+    needed = ("shard", "name", "config_hash", "bytes", "sha256")
+    return marker if isinstance(marker, dict) and all(k in marker for k in needed) else None
+
+
+def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str) -> dict | None:
+    """The shard's marker if it is complete and made with this config, else None.
+
+    A kept tar is re-hashed: a shard changed in place (same size, other bytes) is redone, not kept.
+    """
+    marker = read_marker(marker_path(out, stage, plan))
+    if marker is None or marker["config_hash"] != chash:
         return None
     if marker["shard"] is not None:
         tar = out / marker["shard"]
-        if not tar.is_file() or tar.stat().st_size != marker["bytes"]:
+        if not tar.is_file() or tar.stat().st_size != marker["bytes"] or file_sha256(tar) != marker["sha256"]:
             return None
     return marker
+
+
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    sha = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            sha.update(block)
+    return sha.hexdigest()
 
 
 @contextlib.contextmanager
@@ -221,11 +245,8 @@ def _stage_markers(out: Path, stage: str, plans: list[ShardPlan], chash: str) ->
     """Markers of an earlier run of ``stage`` that cover every shard of this images stage."""
     found = {}
     for p in plans:
-        path = marker_path(out, stage, p)
-        if not path.is_file():
-            return None
-        m = json.loads(path.read_text())
-        if m.get("images_hash") != chash:
+        m = read_marker(marker_path(out, stage, p))
+        if m is None or m.get("images_hash") != chash:
             return None
         found[p.name] = m
     return found
@@ -237,10 +258,18 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
     """Run the images stage (resumed) and the requested model stages; write tables and manifest."""
     out = Path(out)
     hashes = stage_plan(config, stages)
-    if overwrite:
-        clean_output(out)
-    out.mkdir(parents=True, exist_ok=True)
     chash = config_hash(config)
+    with output_lock(out, config["dataset"], chash):
+        if overwrite:
+            clean_output(out)
+        else:
+            check_not_foreign(out, config["dataset"], chash)
+        return _prepare_locked(source_index, config, out, workers, scheduler, progress, on_client, hashes, chash)
+
+
+def _prepare_locked(source_index, config: dict, out: Path, workers: int, scheduler: str | None, progress: bool,
+                    on_client, hashes: dict[str, str], chash: str) -> PrepareResult:
+    """The body of :func:`prepare`, run while this job holds the output folder's lock."""
     plans = plan_shards(source_index.samples, int(config["shard_size"]))
     markers: dict[str, dict] = {p.name: m for p in plans if (m := load_committed(out, IMAGES, p, chash))}
     todo = [p for p in plans if p.name not in markers]

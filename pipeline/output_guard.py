@@ -1,0 +1,102 @@
+"""One job per output folder, and no silent rebuild of another dataset's folder.
+
+Policy (docs/architecture.md): ``prepare`` holds ``<out>/.prepare.lock`` while it runs. The file
+is created exclusively (``O_CREAT | O_EXCL``) and names the holder (host, pid, start time,
+dataset, config hash). A second job refuses with that name. A lock is stale, and taken over, when
+its holder ran on this host and that pid is gone, or when the file is unreadable (a crash while
+writing it); a lock from another host is never guessed stale: the message says how to remove it.
+An output folder whose images were made with another dataset or config is refused unless
+``overwrite`` discards it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+LOCK_NAME = ".prepare.lock"
+
+
+class OutputBusyError(ValueError):
+    pass
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _holder(path: Path) -> dict | None:
+    """The lock's content, or None when it is unreadable (treated as stale)."""
+    try:
+        holder = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return holder if isinstance(holder, dict) and isinstance(holder.get("pid"), int) else None
+
+
+@contextlib.contextmanager
+def output_lock(out: Path, dataset: str, chash: str):
+    """Hold the output folder's lock for the duration of a job."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK_NAME
+    me = {"host": socket.gethostname(), "pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+          "dataset": dataset, "config_hash": chash}
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            holder = _holder(path)
+            if holder is not None and (holder.get("host") != me["host"] or _alive(holder["pid"])):
+                raise OutputBusyError(
+                    f"{out}: another prepare job is writing here (pid {holder['pid']} on {holder.get('host')}, "
+                    f"started {holder.get('started')}, dataset {holder.get('dataset')}, config "
+                    f"{str(holder.get('config_hash'))[:12]}); wait for it, or remove {path} if that job is dead"
+                ) from None
+            path.unlink(missing_ok=True)  # stale: its holder is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        break
+    else:
+        raise OutputBusyError(f"{path}: could not take the lock (it keeps reappearing)")
+    try:
+        yield
+    finally:
+        if _holder(path) == me:
+            path.unlink(missing_ok=True)
+
+
+def check_not_foreign(out: Path, dataset: str, chash: str) -> None:
+    """Refuse an output folder that holds a dataset made from another dataset or config."""
+    manifest = out / "manifest.json"
+    found = None
+    if manifest.is_file():
+        try:
+            m = json.loads(manifest.read_text())
+            found = (m.get("dataset"), m.get("config_hash")) if isinstance(m, dict) else None
+        except (OSError, ValueError):
+            found = None
+    if found is None:
+        for marker in sorted((out / "_commits" / "images").glob("*.json"))[:1]:
+            try:
+                m = json.loads(marker.read_text())
+                found = (None, m.get("config_hash")) if isinstance(m, dict) else None
+            except (OSError, ValueError):
+                found = None
+    if found is None:
+        return
+    other_dataset, other_hash = found
+    if (other_dataset not in (None, dataset)) or (other_hash and other_hash != chash):
+        raise OutputBusyError(f"{out}: holds a dataset made from {other_dataset or 'another run'} with config "
+                              f"{str(other_hash)[:12]}, not {dataset} with config {chash[:12]}; pass "
+                              "--overwrite to discard it, or choose another --out")

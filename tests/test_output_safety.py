@@ -1,0 +1,81 @@
+"""An output folder belongs to one job and one dataset; what a rerun keeps is what was committed."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline.output_guard import LOCK_NAME, OutputBusyError
+from pipeline.verify import verify
+from tests.conftest import run_prepare, shard_bytes, small_config
+
+PIPELINE = str(Path(sys.executable).parent / "pipeline")
+
+
+def _cmd(world: Path, out: Path, *overrides: str) -> list[str]:
+    return [PIPELINE, "prepare", "--dataset", "vigor", "--root", str(world), "--out", str(out), "--workers", "1",
+            "--no-progress", *(a for o in overrides for a in ("--set", o))]
+
+
+def test_second_job_on_one_folder_is_refused_while_the_first_completes(vigor_world, tmp_path):
+    out = tmp_path / "out"
+    first = subprocess.Popen(_cmd(vigor_world, out, "shard_size=1"), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / LOCK_NAME).exists() and time.time() < deadline:
+        time.sleep(0.01)
+    holder = json.loads((out / LOCK_NAME).read_text())
+    assert holder["pid"] == first.pid
+    second = subprocess.run(_cmd(vigor_world, out, "shard_size=2"), capture_output=True, text=True, timeout=300)
+    assert second.returncode == 1 and f"pid {first.pid}" in second.stderr and "another prepare job" in second.stderr
+    stdout, stderr = first.communicate(timeout=600)
+    assert first.returncode == 0, stderr
+    assert not (out / LOCK_NAME).exists()
+    report = verify(str(out / "manifest.json"))
+    assert report.ok and report.samples == 32
+
+
+def test_stale_or_garbage_locks_are_taken_over(vigor_world, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (out / LOCK_NAME).write_text(json.dumps({"host": os.uname().nodename, "pid": int(dead.stdout), "started": "x"}))
+    assert run_prepare(vigor_world, out).counts["written"] == 32
+    (out / LOCK_NAME).write_text("{garbage")  # a crash while writing the lock
+    assert run_prepare(vigor_world, out).shards_kept > 0
+    (out / LOCK_NAME).write_text(json.dumps({"host": "elsewhere", "pid": 1, "started": "x"}))
+    with pytest.raises(OutputBusyError, match="pid 1 on elsewhere"):
+        run_prepare(vigor_world, out)  # another host's lock is never guessed stale
+
+
+def test_folder_of_another_config_is_refused_without_overwrite(vigor_world, small_dataset, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(small_dataset, out)
+    before = shard_bytes(out)
+    with pytest.raises(OutputBusyError, match="--overwrite"):
+        run_prepare(vigor_world, out, small_config("shard_size=5"))
+    assert shard_bytes(out) == before  # nothing touched
+    result = run_prepare(vigor_world, out, small_config("shard_size=5"), overwrite=True)
+    assert result.counts["written"] == 32
+    tars = {str(p.relative_to(out)) for p in (out / "shards").rglob("*.tar")}
+    listed = {s["url"] for s in json.loads((out / "manifest.json").read_text())["shards"]}
+    assert tars == listed  # no orphan shards of the earlier config
+
+
+def test_rerun_redoes_a_kept_shard_changed_in_place_and_a_garbage_marker(vigor_world, small_dataset, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(small_dataset, out)
+    tar = sorted((out / "shards" / "images").rglob("*.tar"))[0]
+    data = bytearray(tar.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, other bytes
+    tar.write_bytes(bytes(data))
+    marker = sorted((out / "_commits" / "images").glob("*.json"))[-1]
+    marker.write_text("not json at all")
+    result = run_prepare(vigor_world, out)
+    assert result.shards_done == 2 and result.counts["written"] == 32
+    assert shard_bytes(out) == shard_bytes(small_dataset)
