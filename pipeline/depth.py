@@ -35,7 +35,7 @@ PRESETS = {
 
 def decode_depth(data: bytes, name: str, spec: DepthSpec, expected_hw: tuple[int, int]) -> np.ndarray:
     """Range in metres (float32) with NaN where there is no hit; raises BadInput."""
-    from pipeline.imageio import check_complete
+    from pipeline.imageio import decode
 
     if spec.name == "npy_m":
         import io
@@ -45,10 +45,7 @@ def decode_depth(data: bytes, name: str, spec: DepthSpec, expected_hw: tuple[int
         except ValueError as err:
             raise BadInput("decode_error", f"{name}: not a .npy depth map ({err})") from None
     else:
-        check_complete(data, name)
-        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise BadInput("decode_error", f"{name}: OpenCV could not decode the depth map")
+        raw = decode(data, name, tuple(expected_hw), flags=cv2.IMREAD_UNCHANGED)
         if raw.ndim == 3:
             raw = raw[..., spec.channel or 0]
     if raw.shape[:2] != tuple(expected_hw):

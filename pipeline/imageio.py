@@ -15,6 +15,7 @@ from pipeline.records import BadInput
 JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
 PNG_SIG, PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
 
+REDUCED_FLAGS = (cv2.IMREAD_REDUCED_COLOR_2, cv2.IMREAD_REDUCED_COLOR_4, cv2.IMREAD_REDUCED_COLOR_8)
 cv2.setNumThreads(1)  # one decode per worker process; parallelism comes from Dask
 
 
@@ -35,19 +36,40 @@ def check_complete(data: bytes, name: str) -> None:
                                        f"(starts with {data[:8]!r})")
 
 
+MAX_PIXELS = 1 << 26  # 64 Mpx: an image without an expected size may declare at most this many
+
+
 def decode(data: bytes, name: str, expected_hw: tuple[int, int] | None = None,
-           reduce: int = 1) -> np.ndarray:
-    """BGR uint8 image; ``reduce`` in (1, 2, 4, 8) decodes a JPEG at reduced DCT scale."""
-    check_complete(data, name)
-    flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-             8: cv2.IMREAD_REDUCED_COLOR_8}[reduce if data.startswith(JPEG_SOI) else 1]
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+           reduce: int = 1, flags: int | None = None) -> np.ndarray:
+    """BGR uint8 image; ``reduce`` in (1, 2, 4, 8) decodes a JPEG at reduced DCT scale.
+
+    The size is read from the header before any pixel is decoded: a header that declares another
+    size than ``expected_hw`` (or more than MAX_PIXELS without one) is ``bad_size``, so a lying or
+    enormous header costs neither the decoder's memory nor a failed job.
+    """
+    if expected_hw is not None:
+        header_size(data, name, expected_hw)
+    else:
+        check_complete(data, name)
+        hw = _png_size(data) if data.startswith(PNG_SIG) else _jpeg_size(data)
+        if hw is None:
+            raise BadInput("decode_error", f"{name}: no image size in the file header")
+        if hw[0] * hw[1] > MAX_PIXELS:
+            raise BadInput("bad_size", f"{name}: header declares {hw[1]} x {hw[0]} px, more than the "
+                                       f"{MAX_PIXELS} pixels allowed")
+    if flags is None:
+        flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                 8: cv2.IMREAD_REDUCED_COLOR_8}[reduce if data.startswith(JPEG_SOI) else 1]
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as err:
+        detail = str(err).strip()[:120]
+        raise BadInput("decode_error", f"{name}: OpenCV could not decode the image ({detail})") from None
     if image is None:
         raise BadInput("decode_error", f"{name}: OpenCV could not decode the image")
     if expected_hw is not None:
         got = image.shape[:2]
-        want = tuple(-(-d // reduce) for d in expected_hw) if flags != cv2.IMREAD_COLOR \
-            else tuple(expected_hw)
+        want = tuple(-(-d // reduce) for d in expected_hw) if flags in REDUCED_FLAGS else tuple(expected_hw)
         if tuple(got) != want:
             raise BadInput("bad_size", f"{name}: image is {got[1]} x {got[0]} px, "
                                        f"expected {expected_hw[1]} x {expected_hw[0]}")

@@ -12,7 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.sources.vigor import LayoutError, read_vigor
-from tests.conftest import run_prepare
+from pipeline.stream import open_stream
+from pipeline.verify import verify
+from tests.conftest import run_prepare, small_config
 
 LABELS = "splits__corrected"
 
@@ -33,6 +35,14 @@ def _pano(root: Path, line: str) -> Path:
     city = next(c for c in ("NewYork", "Seattle", "SanFrancisco", "Chicago")
                 if (root / c / "panorama" / line.split()[0]).exists())
     return root / city / "panorama" / line.split()[0]
+
+
+def _jpeg_declaring(data: bytes, width: int, height: int) -> bytes:
+    """The JPEG with its start-of-frame rewritten to declare another size (the scan is unchanged)."""
+    pos = 2
+    while data[pos + 1] not in (0xC0, 0xC1, 0xC2):
+        pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+    return data[:pos + 5] + height.to_bytes(2, "big") + width.to_bytes(2, "big") + data[pos + 9:]
 
 
 @pytest.fixture
@@ -58,6 +68,20 @@ def corrupted(world_copy):
     p = _pano(root, lines[3])
     cv2.imwrite(str(p), np.zeros((512, 1024, 3), np.uint8))
     expect[f"Chicago_{lines[3].split(',')[0]}"] = ("bad_size", p.name)
+    used = {ln.split()[0] for ln in lines[:4]}
+    spare = [ln for ln in _lines(_label_file(root, "Chicago", "pano_label_balanced")) if ln.split()[0] not in used]
+    # a header that declares an enormous image: refused from the header, nothing decoded
+    p = _pano(root, spare[0])
+    p.write_bytes(_jpeg_declaring(p.read_bytes(), 60000, 60000))
+    expect[f"Chicago_{spare[0].split(',')[0]}"] = ("bad_size", "60000 x 60000")
+    # a panorama id with a dot (webdataset would split the key): refused in every split file
+    old_id = spare[1].split(",")[0]
+    new_id = old_id[:5] + "." + old_id[6:]
+    p = _pano(root, spare[1])
+    p.rename(p.with_name(p.name.replace(old_id, new_id)))
+    for label in (root / LABELS / "Chicago").glob("*.txt"):
+        label.write_text(label.read_text().replace(old_id, new_id))
+    expect[f"Chicago_{new_id}"] = ("unsafe_key", new_id)
     ny = _label_file(root, "NewYork")
     ny_lines = _lines(ny)
     # missing panorama
@@ -88,7 +112,7 @@ def corrupted(world_copy):
 def test_each_reason_is_quarantined_and_counts_reconcile(corrupted, tmp_path):
     root, expect = corrupted
     out = tmp_path / "out"
-    result = run_prepare(root, out)
+    result = run_prepare(root, out, small_config("max_error_rate=1.0"))
     rows = pq.read_table(out / "quarantine.parquet").to_pylist()
     for target, (reason, named) in expect.items():
         match = [r for r in rows if r["key"] == target or r["source"] == target]
@@ -96,13 +120,48 @@ def test_each_reason_is_quarantined_and_counts_reconcile(corrupted, tmp_path):
         assert match[0]["reason"] == reason
         assert named in match[0]["detail"]
     assert {r["reason"] for r in rows} == {"truncated_file", "empty_file", "decode_error", "bad_size",
-                                           "missing_file", "bad_label_line", "duplicate_key"}
+                                           "missing_file", "bad_label_line", "duplicate_key", "unsafe_key"}
     c = result.counts
     assert c["input"] == c["written"] + c["quarantined"]
     assert c["quarantined"] == len(rows) == len(expect)
     assert c["input"] == 32 + 3  # 32 panoramas + 2 malformed lines + 1 duplicate line
     assert sum(result.by_reason.values()) == c["quarantined"]
     assert pq.read_table(out / "index.parquet").num_rows == c["written"]
+    assert verify(str(out / "manifest.json")).ok  # every written key is readable by every reader
+    stream = open_stream(str(out / "manifest.json"), "all", fields=("meta",), batch_size=4, shuffle=False)
+    keys = [k for b in stream for k, pad in zip(b["key"], b["is_pad"].tolist(), strict=True) if not pad]
+    assert sorted(keys) == sorted(r["key"] for r in pq.read_table(out / "index.parquet").to_pylist())
+
+
+def test_enormous_header_is_refused_before_decoding_in_bounded_memory(vigor_world, tmp_path):
+    """An image declaring 20000 x 20000 px (1.2 GB decoded) is bad_size from its header alone."""
+    import zlib
+
+    rows = zlib.compressobj()
+    body = b"".join(rows.compress(b"\0" * (1 + 20000 * 3)) for _ in range(20000)) + rows.flush()
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return len(data).to_bytes(4, "big") + kind + data + zlib.crc32(kind + data).to_bytes(4, "big")
+
+    ihdr = (20000).to_bytes(4, "big") * 2 + bytes([8, 2, 0, 0, 0])
+    png = tmp_path / "huge.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b""))
+    probe = ("import resource, sys\n"
+             "from pipeline import imageio\n"
+             "from pipeline.records import BadInput\n"
+             "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+             "data = open(sys.argv[1], 'rb').read()\n"
+             "for expected in ((640, 640), None):\n"
+             "    try:\n"
+             "        imageio.decode(data, sys.argv[1], expected)\n"
+             "    except BadInput as err:\n"
+             "        print(err.reason, err.detail)\n"
+             "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024, 'MB')\n")
+    run = subprocess.run([sys.executable, "-c", probe, str(png)], capture_output=True, text=True, timeout=120)
+    lines = run.stdout.splitlines()
+    assert lines[0].startswith("bad_size") and "20000 x 20000" in lines[0], run.stderr
+    assert lines[1].startswith("bad_size") and "more than" in lines[1]
+    assert int(lines[2].split()[0]) < 100  # nothing near the 1.2 GB a decode would take
 
 
 def test_max_error_rate_fails_the_job_without_a_manifest(corrupted, tmp_path):

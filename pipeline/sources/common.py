@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from pipeline.records import in_validation_fold
+import re
+
+from pipeline.records import QuarantineRow, in_validation_fold
 
 
 def protocol_roles(key: str, city: str, same_area: str, in_cross_area: bool,
@@ -47,3 +49,16 @@ def read_label_text(fs, path: str) -> str:
     so the line that holds them fails to parse and is quarantined with its file and line."""
     with fs.open(path, "rb") as f:
         return f.read().decode("utf-8-sig", errors="replace")
+
+
+SAFE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def unsafe_key(key: str, where: str) -> QuarantineRow | None:
+    """A quarantine row when ``key`` holds a character some reader treats specially (webdataset
+    splits a key at its first dot; '/' and blanks change paths), else None. Real VIGOR and DReSS-D
+    panorama ids use letters, digits, '_' and '-' only."""
+    if SAFE_KEY.fullmatch(key):
+        return None
+    return QuarantineRow(key, where, "unsafe_key", f"{where}: key {key!r} may hold only letters, digits, '_' "
+                                                   "and '-' (webdataset splits keys at dots)")

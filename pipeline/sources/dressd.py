@@ -17,7 +17,7 @@ import hashlib
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles, read_label_text
+from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles, read_label_text, unsafe_key
 from pipeline.sources.vigor import LayoutError, SourceIndex, _join
 
 CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
@@ -70,6 +70,7 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
         panos = file_names(fs, _join(base, city, "panorama"))
         sat_dirs = file_names(fs, _join(base, city, "sat_img"))
         entries: dict[str, dict] = {}
+        refused: set[str] = set()
         for role, name in SPLIT_FILES.items():
             path = _join(split_folder, f"{name}.txt")
             if not fs.isfile(path):
@@ -90,6 +91,12 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
                     continue
                 panoid = parts[1]
                 key = f"{city}_{panoid}"
+                if (bad := unsafe_key(key, where)) is not None:
+                    if key not in refused:  # one input, however many split files list it
+                        refused.add(key)
+                        inputs += 1
+                        quarantine.append(bad)
+                    continue
                 if accept is not None and key not in accept and pano not in accept:
                     continue
                 accepted.update({key, pano})
