@@ -165,13 +165,19 @@ def load_manifest(url: str, allow_unsafe: bool = False) -> dict:
     except FileNotFoundError:
         raise ManifestError(f"{url}: manifest not found (a dataset exists only once its "
                             "manifest.json is written)") from None
-    except json.JSONDecodeError as err:
-        raise ManifestError(f"{url}: not valid JSON ({err})") from None
+    except ValueError as err:  # bad JSON, bad UTF-8
+        raise ManifestError(f"{url}: not valid JSON ({str(err).splitlines()[0][:200]})") from None
+    except RecursionError:
+        raise ManifestError(f"{url}: not valid JSON (nested too deeply)") from None
+    if not isinstance(manifest, dict):
+        raise ManifestError(f"{url}: schema violation at (top level): expected a JSON object, found "
+                            f"{type(manifest).__name__}")
     checked = json.loads(json.dumps(manifest))
     for shard in checked.get("shards", []) if isinstance(checked.get("shards"), list) else []:
-        if not allow_unsafe and isinstance(shard, dict) and "url" in shard:
-            check_relative_url(str(shard["url"]), url)
-        shard["url"] = "checked.tar"
+        if isinstance(shard, dict) and "url" in shard:
+            if not allow_unsafe:
+                check_relative_url(str(shard["url"]), url)
+            shard["url"] = "checked.tar"
     validate(checked, url)
     return manifest
 
@@ -182,7 +188,8 @@ def validate(manifest: dict, url: str = "manifest") -> None:
         jsonschema.validate(manifest, schema)
     except jsonschema.ValidationError as err:
         where = "/".join(str(p) for p in err.absolute_path) or "(top level)"
-        raise ManifestError(f"{url}: schema violation at {where}: {err.message}") from None
+        message = err.message.splitlines()[0][:200]
+        raise ManifestError(f"{url}: schema violation at {where}: {message}") from None
 
 
 def shard_url(manifest_url: str, relative: str) -> str:

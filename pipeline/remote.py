@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import posixpath
 import time
 from pathlib import Path
+from urllib.parse import unquote
 
 import fsspec
 
@@ -22,17 +24,42 @@ class ShardChecksumError(IOError):
     """A shard's bytes do not match its manifest entry."""
 
 
+def decoded_forms(url: str) -> list[str]:
+    """``url`` and what it becomes after each round of percent-decoding (a client or server may
+    decode once or twice), with backslashes read as separators."""
+    forms = [url]
+    for _ in range(3):
+        nxt = unquote(forms[-1])
+        if nxt == forms[-1]:
+            break
+        forms.append(nxt)
+    return [f.replace("\\", "/") for f in forms]
+
+
 def check_relative_url(url: str, manifest_url: str) -> None:
-    """Refuse `pipe:` URLs, absolute paths, other schemes and `..` escapes in a manifest."""
-    if url.startswith("pipe:"):
-        raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} is a shell command (pipe:); "
-                                  "refused (pass allow_unsafe=True to run it)")
-    if "://" in url or url.startswith("/") or url.startswith("~"):
-        raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} is not relative to the "
-                                  "manifest; refused (pass allow_unsafe=True to follow it)")
-    if ".." in url.split("/"):
-        raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} escapes the dataset folder "
-                                  "with '..'; refused (pass allow_unsafe=True to follow it)")
+    """Refuse `pipe:` URLs, absolute paths, other schemes and `..` escapes in a manifest, in the
+    URL as written and in every percent-decoded, normalised form of it (any scheme)."""
+    for form in decoded_forms(url):
+        if form.startswith("pipe:"):
+            raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} is a shell command (pipe:); "
+                                      "refused (pass allow_unsafe=True to run it)")
+        if "://" in form or form.startswith("/") or form.startswith("~") or "\0" in form or ":" in form.split("/")[0]:
+            raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} is not relative to the "
+                                      "manifest; refused (pass allow_unsafe=True to follow it)")
+        if ".." in form.split("/") or posixpath.normpath(form).split("/")[0] == "..":
+            raise UnsafeManifestError(f"{manifest_url}: shard URL {url!r} escapes the dataset folder "
+                                      "with '..'; refused (pass allow_unsafe=True to follow it)")
+
+
+def check_inside(url: str, manifest_url: str) -> None:
+    """A local shard must resolve (symlinks followed) inside the manifest's folder."""
+    if not (is_local(url) and is_local(manifest_url)):
+        return
+    root = os.path.realpath(os.path.dirname(local_path(manifest_url)) or ".")
+    target = os.path.realpath(local_path(url))
+    if os.path.commonpath([root, target]) != root:
+        raise UnsafeManifestError(f"{manifest_url}: shard {url!r} resolves to {target}, outside the dataset "
+                                  f"folder {root} (a symlink out of it); refused")
 
 
 def with_retries(fn, what: str, attempts: int = 4, base_delay: float = 0.2):
@@ -49,10 +76,18 @@ def with_retries(fn, what: str, attempts: int = 4, base_delay: float = 0.2):
     raise AssertionError("unreachable")
 
 
-def read_url(url: str) -> bytes:
+def read_url(url: str, max_bytes: int | None = None) -> bytes:
+    """The bytes at ``url``; with ``max_bytes`` at most that many plus one are read, so a body
+    that never ends (an endless device, a lying server) costs bounded memory."""
     def once() -> bytes:
         with fsspec.open(url, "rb") as f:
-            return f.read()
+            if max_bytes is None:
+                return f.read()
+            chunks, size = [], 0
+            while size <= max_bytes and (chunk := f.read(min(1 << 22, max_bytes + 1 - size))):
+                chunks.append(chunk)
+                size += len(chunk)
+            return b"".join(chunks)
 
     return with_retries(once, url)
 
@@ -100,12 +135,15 @@ class ShardCache:
 def fetch_verified(url: str, sha256: str, nbytes: int) -> bytes:
     """The shard's bytes, checked against size and sha256 (one re-fetch on mismatch)."""
     for _ in range(2):
-        data = read_url(url)
+        data = read_url(url, max_bytes=nbytes)
         if len(data) == nbytes and hashlib.sha256(data).hexdigest() == sha256:
             return data
         if is_local(url):
             break
     got = hashlib.sha256(data).hexdigest()
+    if len(data) > nbytes:
+        raise ShardChecksumError(f"{url}: more than the {nbytes} bytes the manifest lists; refused after "
+                                 f"{len(data)} bytes")
     raise ShardChecksumError(f"{url}: corrupted shard: {len(data)} bytes with sha256 {got[:16]}..., "
                              f"manifest expects {nbytes} bytes with sha256 {sha256[:16]}...")
 

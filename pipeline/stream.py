@@ -31,7 +31,7 @@ from webdataset.filters import _shuffle
 from pipeline.buffer_pool import BufferPool
 from pipeline.codecs import MemberError, decode_image_into, decode_member, image_shape
 from pipeline.manifest import load_manifest, shard_url
-from pipeline.remote import LocalVerifier, ShardCache, check_relative_url, fetch_verified, is_local
+from pipeline.remote import LocalVerifier, ShardCache, check_inside, check_relative_url, fetch_verified, is_local
 from pipeline.shards import iter_samples
 from pipeline.stages.features import decode_tokens
 from viewbridge import geometry
@@ -251,9 +251,12 @@ class _Opener:
     def __init__(self, config: StreamConfig):
         self.cache = ShardCache(config.cache_dir, config.cache_bytes) if config.cache_dir else None
         self.local = LocalVerifier(always=config.verify == "always")
+        self.manifest_url, self.allow_unsafe = config.manifest_url, config.allow_unsafe
 
     def open(self, url: str, sha256: str, nbytes: int):
         if is_local(url):
+            if not self.allow_unsafe:
+                check_inside(url, self.manifest_url)
             return self.local.open(url, sha256, nbytes)
         if self.cache:
             return open(self.cache.get(url, sha256, nbytes), "rb")

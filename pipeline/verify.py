@@ -6,12 +6,11 @@ import hashlib
 import io
 from dataclasses import dataclass, field
 
-import fsspec
 from tqdm import tqdm
 
 from pipeline.codecs import MemberError, decode_member
 from pipeline.manifest import load_manifest, shard_url
-from pipeline.remote import read_parquet
+from pipeline.remote import UnsafeManifestError, check_inside, read_parquet, read_url
 from pipeline.shards import iter_samples
 
 
@@ -34,10 +33,14 @@ def _fields_by_stage(manifest: dict) -> dict[str, set[str]]:
     return stages
 
 
-def check_shard(manifest: dict, url: str, shard: dict, decode: bool = True) -> tuple[int, str | None]:
-    """(samples found, first problem or None) for one shard."""
-    with fsspec.open(url, "rb") as f:
-        data = f.read()
+def check_shard(manifest: dict, manifest_url: str, shard: dict, decode: bool = True) -> tuple[int, str | None]:
+    """(samples found, first problem or None) for one shard; reads at most its listed bytes (+1)."""
+    url = shard_url(manifest_url, shard["url"])
+    try:
+        check_inside(url, manifest_url)
+    except UnsafeManifestError as err:
+        return 0, str(err)
+    data = read_url(url, max_bytes=shard["bytes"])
     if len(data) != shard["bytes"]:
         return 0, f"{url}: {len(data)} bytes, manifest says {shard['bytes']}"
     digest = hashlib.sha256(data).hexdigest()
@@ -72,13 +75,19 @@ def verify(manifest_url: str, decode: bool = True, progress: bool = False) -> Ve
     for name, expected in (("index.parquet", counts["written"]),
                            ("quarantine.parquet", counts["quarantined"])):
         url = shard_url(manifest_url, name)
-        rows = read_parquet(url).num_rows
+        try:
+            rows = read_parquet(url).num_rows
+        except FileNotFoundError:
+            report.problems.append(f"{url}: missing (the manifest counts {expected} rows)")
+            continue
+        except (OSError, ValueError) as err:
+            report.problems.append(f"{url}: not a readable Parquet table ({str(err).splitlines()[0][:120]})")
+            continue
         if rows != expected:
             report.problems.append(f"{url}: {rows} rows, manifest counts {expected}")
     per_stage: dict[str, int] = {}
     for shard in tqdm(manifest["shards"], desc="verify", unit="shard", disable=not progress):
-        url = shard_url(manifest_url, shard["url"])
-        found, problem = check_shard(manifest, url, shard, decode)
+        found, problem = check_shard(manifest, manifest_url, shard, decode)
         report.shards += 1
         report.samples += found
         report.bytes += shard["bytes"]

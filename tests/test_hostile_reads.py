@@ -1,0 +1,120 @@
+"""Manifests and servers that lie: escapes after decoding, endless bodies, symlinks out of the
+dataset, malformed JSON; each is a one-line error and no byte is read outside the dataset."""
+
+import functools
+import json
+import os
+import shutil
+import threading
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+import pytest
+
+from pipeline.manifest import ManifestError, load_manifest
+from pipeline.remote import ShardChecksumError, UnsafeManifestError, fetch_verified
+from pipeline.stream import StreamError, open_stream
+from pipeline.verify import verify
+
+
+class _Logged(SimpleHTTPRequestHandler):
+    requests: list[str] = []
+
+    def log_message(self, *args):
+        pass
+
+    def do_GET(self):
+        _Logged.requests.append(self.path)
+        if self.path.startswith("/endless"):
+            self.send_response(200)
+            self.end_headers()
+            try:
+                for _ in range(4096):  # 256 MB unless the client stops reading
+                    self.wfile.write(b"\0" * (1 << 16))
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+            return
+        super().do_GET()
+
+
+@pytest.fixture
+def served(small_dataset, tmp_path):
+    """A copy of the dataset in <root>/data with a secret beside it, served over HTTP."""
+    root = tmp_path / "www"
+    shutil.copytree(small_dataset, root / "data")
+    (root / "secret.tar").write_bytes(b"secret")
+    server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_Logged, directory=str(root)))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    _Logged.requests.clear()
+    yield root, f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+
+
+def _rewrite(manifest_path, url: str) -> None:
+    manifest = json.loads(manifest_path.read_text())
+    manifest["shards"][0]["url"] = url
+    manifest_path.write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("escape", ["%2e%2e/secret.tar", "%252e%252e/secret.tar", "shards/%2E%2E/%2e%2e/../secret.tar",
+                                    "..%2fsecret.tar", "..\\secret.tar", "%2fetc/passwd", "file:%2f%2fetc/passwd"])
+def test_percent_encoded_escapes_are_refused_before_any_request(served, escape):
+    root, base = served
+    _rewrite(root / "data" / "manifest.json", escape)
+    with pytest.raises(UnsafeManifestError, match="refused"):
+        load_manifest(f"{base}/data/manifest.json")
+    with pytest.raises(UnsafeManifestError, match="refused"):
+        open_stream(f"{base}/data/manifest.json", "all", batch_size=4).__iter__().__next__()
+    assert not any("secret" in r or "etc" in r for r in _Logged.requests), _Logged.requests
+
+
+def test_an_endless_body_is_read_only_to_the_listed_size(served):
+    _, base = served
+    with pytest.raises(ShardChecksumError, match="more than the 1000 bytes"):
+        fetch_verified(f"{base}/endless", "0" * 64, 1000)
+
+
+def test_symlinks_out_of_the_dataset_are_refused(small_dataset, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(small_dataset, data)
+    manifest = json.loads((data / "manifest.json").read_text())
+    first = data / manifest["shards"][0]["url"]
+    first.unlink()
+    os.symlink("/dev/zero", first)  # an endless device behind a shard name
+    with pytest.raises(UnsafeManifestError, match="outside the dataset folder"):
+        list(open_stream(str(data / "manifest.json"), "all", batch_size=4, shuffle=False))
+    report = verify(str(data / "manifest.json"))
+    assert not report.ok and "outside the dataset folder" in report.problems[0]
+
+
+@pytest.mark.parametrize("content, expected", [
+    ("[1, 2, 3]", "schema violation"),
+    ('{"shards": [7]}', "schema violation"),
+    ("[" * 100000 + "]" * 100000, "not valid JSON"),
+    ("\xff\xfe garbage", "not valid JSON"),
+])
+def test_malformed_manifests_are_one_line_errors(tmp_path, content, expected):
+    path = tmp_path / "manifest.json"
+    path.write_bytes(content.encode("utf-8", "surrogateescape") if isinstance(content, str) else content)
+    with pytest.raises(ManifestError, match=expected) as err:
+        load_manifest(str(path))
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_missing_index_is_a_clear_error(small_dataset, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(small_dataset, data)
+    (data / "index.parquet").unlink()
+    report = verify(str(data / "manifest.json"))
+    assert not report.ok and "index.parquet" in report.problems[0]
+
+
+@pytest.mark.parametrize("kwargs, allowed", [
+    ({"rank": 2, "world_size": 2}, "0 <= rank < world_size"), ({"rank": -1, "world_size": 2}, "0 <= rank"),
+    ({"rank": 0, "world_size": 0}, "0 <= rank < world_size"), ({"batch_size": 0}, "integer >= 1"),
+    ({"batch_size": 2.5}, "integer >= 1"), ({"verify": "sometimes"}, "'once' or 'always'"),
+    ({"orientation": "nan"}, "degrees in"), ({"orientation": "400"}, "degrees in"),
+    ({"decode_threads": -1}, "integer >= 1"),
+])
+def test_stream_arguments_say_what_is_allowed(small_dataset, kwargs, allowed):
+    with pytest.raises(StreamError, match=allowed):
+        open_stream(str(small_dataset / "manifest.json"), "all", **kwargs)
