@@ -182,10 +182,10 @@ def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -
     from pipeline.manifest import load_manifest
 
     if key is None:
-        from pipeline.manifest import shard_url
+        from pipeline.manifest import table_url
         from pipeline.remote import read_parquet
 
-        key = read_parquet(shard_url(manifest, "index.parquet"), columns=["key"])["key"][0].as_py()
+        key = read_parquet(table_url(manifest, load_manifest(manifest), "index"), columns=["key"])["key"][0].as_py()
     try:
         if load_manifest(manifest)["dataset"] == "cvfm":
             meta = inspect_cvfm(manifest, key, out_png, matches)
@@ -216,10 +216,15 @@ def demo(out: str, panoramas: int, workers: int) -> None:
 @click.option("--to", "dest", required=True, help="Destination folder URL (s3://, gs://, file://, ...).")
 def publish(manifest: str, dest: str) -> None:
     """Upload a dataset, verify every shard at the destination, and write the manifest last."""
+    from pipeline.publish import PublishError
     from pipeline.publish import publish as run_publish
 
-    info = run_publish(manifest, dest)
-    click.echo(f"publish: {info['shards']} shards, {info['bytes'] / 1e6:.1f} MB -> {info['manifest']}")
+    try:
+        info = run_publish(manifest, dest)
+    except PublishError as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(f"publish: {info['shards']} shards ({info['reused']} already there), {info['bytes'] / 1e6:.1f} MB "
+               f"-> {info['manifest']}")
 
 
 @main.group()

@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow.compute as pc
 
 from pipeline.codecs import decode_member
-from pipeline.manifest import load_manifest, shard_url
+from pipeline.manifest import load_manifest, shard_url, table_url
 from pipeline.remote import read_parquet
 from pipeline.shards import iter_samples
 from viewbridge import geometry
@@ -35,7 +35,7 @@ def stored_images(sample: dict, manifest_url: str) -> tuple[np.ndarray, np.ndarr
 def read_sample(manifest_url: str, key: str) -> tuple[dict, dict]:
     """(manifest, {ext: decoded member}) of one sample from every stage's shard."""
     manifest = load_manifest(manifest_url)
-    index = read_parquet(shard_url(manifest_url, "index.parquet"), columns=["key", "shard"])
+    index = read_parquet(table_url(manifest_url, manifest, "index"), columns=["key", "shard"])
     hit = index.filter(pc.equal(index["key"], key))
     if hit.num_rows == 0:
         raise KeyError(f"{key!r} is not in {manifest_url} (see index.parquet for the keys)")

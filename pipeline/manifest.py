@@ -178,6 +178,10 @@ def load_manifest(url: str, allow_unsafe: bool = False) -> dict:
             if not allow_unsafe:
                 check_relative_url(str(shard["url"]), url)
             shard["url"] = "checked.tar"
+    tables = checked.get("tables", {})
+    if not allow_unsafe and isinstance(tables, dict):
+        for value in tables.values():
+            check_relative_url(str(value), url)
     validate(checked, url)
     return manifest
 
@@ -190,6 +194,15 @@ def validate(manifest: dict, url: str = "manifest") -> None:
         where = "/".join(str(p) for p in err.absolute_path) or "(top level)"
         message = err.message.splitlines()[0][:200]
         raise ManifestError(f"{url}: schema violation at {where}: {message}") from None
+
+
+TABLES = ("index", "quarantine")
+
+
+def table_url(manifest_url: str, manifest: dict, name: str) -> str:
+    """URL of a dataset table (``index`` or ``quarantine``): where the manifest's ``tables`` says
+    (a published copy's content-addressed path), else ``<name>.parquet`` beside the manifest."""
+    return shard_url(manifest_url, manifest.get("tables", {}).get(name, f"{name}.parquet"))
 
 
 def shard_url(manifest_url: str, relative: str) -> str:

@@ -1,15 +1,29 @@
-"""`pipeline publish`: copy a prepared dataset to any fsspec URL, verify it there, manifest last."""
+"""`pipeline publish`: copy a prepared dataset to any fsspec URL, verify it there, manifest last.
+
+Nothing a published manifest refers to is ever overwritten (docs/architecture.md, "Publishing"):
+shards and tables go to content-addressed paths (``<name>-<sha256[:16]>.tar``), so an upload
+that fails half-way over an earlier version leaves that version whole, and a shard that did not
+change is not uploaded again. The new ``manifest.json`` is written last (on a local destination
+under a temporary name, then renamed): readers see the old dataset or the new one, never a mix.
+Superseded files stay until removed by hand.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import posixpath
 
 import fsspec
 from tqdm import tqdm
 
-from pipeline.manifest import load_manifest, shard_url
-from pipeline.remote import fetch_verified, read_url, with_retries
+from pipeline.manifest import TABLES, load_manifest, shard_url, table_url
+from pipeline.remote import fetch_verified, is_local, local_path, read_url, with_retries
+
+
+class PublishError(ValueError):
+    pass
 
 
 def _write(url: str, data: bytes) -> None:
@@ -20,20 +34,71 @@ def _write(url: str, data: bytes) -> None:
     with_retries(once, url)
 
 
+def _write_last(url: str, data: bytes) -> None:
+    """The manifest: atomically replaced on a local disk; one PUT elsewhere (atomic on object stores)."""
+    if is_local(url):
+        path = local_path(url)
+        tmp = f"{path}.tmp-{os.getpid()}"
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    else:
+        _write(url, data)
+
+
+def content_path(relative: str, sha256: str) -> str:
+    """``shards/images/g/x.tar`` -> ``shards/images/g/x-<sha256[:16]>.tar``: one name per content."""
+    stem, ext = posixpath.splitext(relative)
+    return f"{stem}-{sha256[:16]}{ext}"
+
+
+def _present(url: str, sha256: str, nbytes: int) -> bool:
+    """Whether ``url`` already holds exactly these bytes (so it need not be written again)."""
+    try:
+        data = read_url(url, max_bytes=nbytes)
+    except (FileNotFoundError, OSError):
+        return False
+    return len(data) == nbytes and hashlib.sha256(data).hexdigest() == sha256
+
+
+def _same_folder(source_manifest: str, dest: str) -> bool:
+    src = source_manifest.rsplit("/", 1)[0] if "/" in source_manifest else "."
+    if is_local(src) and is_local(dest):
+        return os.path.realpath(local_path(src)) == os.path.realpath(local_path(dest))
+    return src.rstrip("/") == dest.rstrip("/")
+
+
+def _put(url: str, data: bytes, sha256: str) -> bool:
+    """Write ``data`` to a content-addressed ``url`` unless it is there; verify it. True if written."""
+    if _present(url, sha256, len(data)):
+        return False
+    _write(url, data)
+    if not _present(url, sha256, len(data)):
+        raise OSError(f"{url}: the uploaded copy does not match the manifest's checksum")
+    return True
+
+
 def publish(manifest_url: str, dest: str, progress: bool = True) -> dict:
-    """Upload shards (verified before and after), the index tables, then the manifest."""
+    """Upload shards and tables to content-addressed paths (verified before and after), then the manifest."""
     manifest = load_manifest(manifest_url)
     dest = dest.rstrip("/")
-    uploaded = 0
-    for shard in tqdm(manifest["shards"], desc="publish", unit="shard", disable=not progress):
+    if _same_folder(manifest_url, dest):
+        raise PublishError(f"{dest}: is the folder of {manifest_url} itself; publish to another folder")
+    uploaded, reused = 0, 0
+    published = json.loads(json.dumps(manifest))
+    for shard in tqdm(published["shards"], desc="publish", unit="shard", disable=not progress):
         data = fetch_verified(shard_url(manifest_url, shard["url"]), shard["sha256"], shard["bytes"])
-        target = f"{dest}/{shard['url']}"
-        _write(target, data)
-        back = read_url(target)
-        if len(back) != shard["bytes"] or hashlib.sha256(back).hexdigest() != shard["sha256"]:
-            raise OSError(f"{target}: the uploaded copy does not match the manifest's checksum")
-        uploaded += len(data)
-    for name in ("index.parquet", "quarantine.parquet"):
-        _write(f"{dest}/{name}", read_url(shard_url(manifest_url, name)))
-    _write(f"{dest}/manifest.json", json.dumps(manifest, indent=1, sort_keys=True).encode())
-    return {"shards": len(manifest["shards"]), "bytes": uploaded, "manifest": f"{dest}/manifest.json"}
+        shard["url"] = content_path(shard["url"], shard["sha256"])
+        if _put(f"{dest}/{shard['url']}", data, shard["sha256"]):
+            uploaded += len(data)
+        else:
+            reused += 1
+    published["tables"] = {}
+    for name in TABLES:
+        data = read_url(table_url(manifest_url, manifest, name))
+        sha = hashlib.sha256(data).hexdigest()
+        published["tables"][name] = content_path(f"tables/{name}.parquet", sha)
+        _put(f"{dest}/{published['tables'][name]}", data, sha)
+    _write_last(f"{dest}/manifest.json", json.dumps(published, indent=1, sort_keys=True).encode())
+    return {"shards": len(manifest["shards"]), "bytes": uploaded, "reused": reused,
+            "manifest": f"{dest}/manifest.json"}

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from tqdm import tqdm
 
 from pipeline.codecs import MemberError, decode_member
-from pipeline.manifest import load_manifest, shard_url
+from pipeline.manifest import load_manifest, shard_url, table_url
 from pipeline.remote import UnsafeManifestError, check_inside, read_parquet, read_url
 from pipeline.shards import iter_samples
 
@@ -72,9 +72,8 @@ def verify(manifest_url: str, decode: bool = True, progress: bool = False) -> Ve
     if counts["input"] != counts["written"] + counts["quarantined"]:
         report.problems.append(f"{manifest_url}: counts do not add up: input {counts['input']} != "
                                f"written {counts['written']} + quarantined {counts['quarantined']}")
-    for name, expected in (("index.parquet", counts["written"]),
-                           ("quarantine.parquet", counts["quarantined"])):
-        url = shard_url(manifest_url, name)
+    for name, expected in (("index", counts["written"]), ("quarantine", counts["quarantined"])):
+        url = table_url(manifest_url, manifest, name)
         try:
             rows = read_parquet(url).num_rows
         except FileNotFoundError:
