@@ -93,12 +93,34 @@ def publish(manifest_url: str, dest: str, progress: bool = True) -> dict:
             uploaded += len(data)
         else:
             reused += 1
-    published["tables"] = {}
+    renamed = {old["url"]: new["url"] for old, new in zip(manifest["shards"], published["shards"], strict=True)}
+    published["tables"], tables = {}, {}
     for name in TABLES:
         data = read_url(table_url(manifest_url, manifest, name))
+        if name == "index":
+            data = _index_with_urls(data, renamed)
         sha = hashlib.sha256(data).hexdigest()
         published["tables"][name] = content_path(f"tables/{name}.parquet", sha)
         _put(f"{dest}/{published['tables'][name]}", data, sha)
+        tables[name] = data
     _write_last(f"{dest}/manifest.json", json.dumps(published, indent=1, sort_keys=True).encode())
+    for name, data in tables.items():  # the contract's plain names, for readers that do not read `tables`
+        _write(f"{dest}/{name}.parquet", data)
     return {"shards": len(manifest["shards"]), "bytes": uploaded, "reused": reused,
             "manifest": f"{dest}/manifest.json"}
+
+
+def _index_with_urls(data: bytes, renamed: dict[str, str]) -> bytes:
+    """The index table with its ``shard`` column naming the published (content-addressed) URLs."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(pa.BufferReader(data))
+    if "shard" in table.column_names and table.num_rows:
+        urls = pa.array([renamed.get(u, u) for u in table["shard"].to_pylist()], pa.string())
+        table = table.set_column(table.column_names.index("shard"), "shard", urls)
+    sink = io.BytesIO()
+    pq.write_table(table, sink)
+    return sink.getvalue()

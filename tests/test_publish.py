@@ -3,9 +3,11 @@
 import json
 import shutil
 
+import pyarrow.parquet as pq
 import pytest
 
 import pipeline.publish
+from pipeline.inspect_sample import read_sample
 from pipeline.publish import PublishError, publish
 from pipeline.verify import verify
 from tests.conftest import run_prepare, small_config
@@ -43,6 +45,11 @@ def test_failed_publish_over_a_copy_leaves_it_valid(small_dataset, second_versio
     publish(str(second_version / "manifest.json"), str(dest), progress=False)
     assert json.loads((dest / "manifest.json").read_text())["config_hash"] != json.loads(old_manifest)["config_hash"]
     assert verify(str(dest / "manifest.json")).ok and verify(str(dest / "previous.json")).ok
+    index = pq.read_table(dest / "index.parquet").to_pylist()  # the contract: shard = url as in the manifest
+    urls = {s["url"] for s in json.loads((dest / "manifest.json").read_text())["shards"]}
+    assert len(index) == 32 and {r["shard"] for r in index} <= urls
+    _, sample = read_sample(str(dest / "manifest.json"), index[0]["key"])
+    assert "sat.jpg" in sample
 
 
 def test_republishing_unchanged_shards_uploads_nothing(small_dataset, tmp_path):
