@@ -15,6 +15,7 @@ from pipeline.remote import check_relative_url
 
 FORMAT = "viewbridge-shards/1"
 SCHEMA_PATH = Path(__file__).resolve().parents[1] / "manifests" / "manifest.schema.json"
+MAX_MANIFEST_BYTES = 256 << 20  # read at most this much (+1) of a manifest: an endless body is refused
 INDEX_COLUMNS = ["key", "shard", "group", "city", "lat", "lon", "cam_x", "cam_y", "gsd", "yaw"]
 
 IMAGE_FIELDS = {
@@ -161,7 +162,10 @@ def load_manifest(url: str, allow_unsafe: bool = False) -> dict:
     """
     try:
         with fsspec.open(url, "rb") as f:
-            manifest = json.loads(f.read())
+            raw = f.read(MAX_MANIFEST_BYTES + 1)
+        if len(raw) > MAX_MANIFEST_BYTES:
+            raise ManifestError(f"{url}: larger than {MAX_MANIFEST_BYTES} bytes; not a manifest")
+        manifest = json.loads(raw)
     except FileNotFoundError:
         raise ManifestError(f"{url}: manifest not found (a dataset exists only once its "
                             "manifest.json is written)") from None

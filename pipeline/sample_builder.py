@@ -14,12 +14,18 @@ from pipeline.stages.panorama import align_panorama, residual_yaw
 from pipeline.stages.satellite import crop_geometry, warp_crop
 from viewbridge import geometry
 
+MAX_INPUT_BYTES = 256 << 20  # a raw image or label side file larger than this is not an input (bad_size)
 
-def read_bytes(path: str) -> bytes:
-    """The file's bytes; a missing or unreadable file becomes BadInput."""
+
+def read_bytes(path: str, max_bytes: int = MAX_INPUT_BYTES) -> bytes:
+    """The file's bytes; a missing, unreadable or oversized file (an endless device behind a name)
+    becomes BadInput after reading at most ``max_bytes`` + 1 bytes."""
     try:
         with fsspec.open(path, "rb") as f:
-            return f.read()
+            data = f.read(max_bytes + 1)
+        if len(data) > max_bytes:
+            raise BadInput("bad_size", f"{path}: larger than {max_bytes} bytes; not a dataset file")
+        return data
     except FileNotFoundError:
         raise BadInput("missing_file", f"{path}: file not found") from None
     except OSError as err:

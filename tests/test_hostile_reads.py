@@ -118,3 +118,22 @@ def test_missing_index_is_a_clear_error(small_dataset, tmp_path):
 def test_stream_arguments_say_what_is_allowed(small_dataset, kwargs, allowed):
     with pytest.raises(StreamError, match=allowed):
         open_stream(str(small_dataset / "manifest.json"), "all", **kwargs)
+
+
+def test_endless_inputs_behind_file_names_are_refused(world_copy, tmp_path):
+    """A panorama that is an endless device is quarantined (bad_size) and the job completes; a
+    manifest that is one is a one-line error."""
+    import pyarrow.parquet as pq
+
+    from tests.conftest import run_prepare
+
+    pano = sorted((world_copy / "Chicago" / "panorama").iterdir())[0]
+    pano.unlink()
+    os.symlink("/dev/zero", pano)
+    result = run_prepare(world_copy, tmp_path / "out")
+    rows = pq.read_table(tmp_path / "out" / "quarantine.parquet").to_pylist()
+    assert [r["reason"] for r in rows] == ["bad_size"] and pano.name in rows[0]["detail"]
+    assert result.counts["written"] == 31 and result.manifest_path is not None
+    os.symlink("/dev/zero", tmp_path / "manifest.json")
+    with pytest.raises(ManifestError, match="not a manifest"):
+        load_manifest(str(tmp_path / "manifest.json"))
