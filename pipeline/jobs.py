@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import logging
 import os
 import shutil
@@ -29,7 +28,7 @@ from pipeline.model_stages import build_model_shard
 from pipeline.output_guard import check_not_foreign, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.sample_builder import BUILDERS, quarantine_from, sample_json
-from pipeline.shards import write_json_atomic, write_tar
+from pipeline.shards import read_json_object, write_json_atomic, write_tar
 
 IMAGES = "images"
 
@@ -111,12 +110,9 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
 
 def read_marker(path: Path) -> dict | None:
     """A commit marker, or None when it is missing or not a marker (garbage means not committed)."""
-    try:
-        marker = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
+    marker = read_json_object(path)
     needed = ("shard", "name", "config_hash", "bytes", "sha256")
-    return marker if isinstance(marker, dict) and all(k in marker for k in needed) else None
+    return marker if marker is not None and all(k in marker for k in needed) else None
 
 
 def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str) -> dict | None:

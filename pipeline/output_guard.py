@@ -18,6 +18,8 @@ import socket
 import time
 from pathlib import Path
 
+from pipeline.shards import read_json_object
+
 LOCK_NAME = ".prepare.lock"
 
 
@@ -37,11 +39,8 @@ def _alive(pid: int) -> bool:
 
 def _holder(path: Path) -> dict | None:
     """The lock's content, or None when it is unreadable (treated as stale)."""
-    try:
-        holder = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return holder if isinstance(holder, dict) and isinstance(holder.get("pid"), int) else None
+    holder = read_json_object(path)
+    return holder if holder is not None and isinstance(holder.get("pid"), int) else None
 
 
 @contextlib.contextmanager
@@ -78,24 +77,13 @@ def output_lock(out: Path, dataset: str, chash: str):
 
 def check_not_foreign(out: Path, dataset: str, chash: str) -> None:
     """Refuse an output folder that holds a dataset made from another dataset or config."""
-    manifest = out / "manifest.json"
-    found = None
-    if manifest.is_file():
-        try:
-            m = json.loads(manifest.read_text())
-            found = (m.get("dataset"), m.get("config_hash")) if isinstance(m, dict) else None
-        except (OSError, ValueError):
-            found = None
+    found = read_json_object(out / "manifest.json")
     if found is None:
-        for marker in sorted((out / "_commits" / "images").glob("*.json"))[:1]:
-            try:
-                m = json.loads(marker.read_text())
-                found = (None, m.get("config_hash")) if isinstance(m, dict) else None
-            except (OSError, ValueError):
-                found = None
+        marker = next(iter(sorted((out / "_commits" / "images").glob("*.json"))), None)
+        found = read_json_object(marker) if marker else None
     if found is None:
         return
-    other_dataset, other_hash = found
+    other_dataset, other_hash = found.get("dataset"), found.get("config_hash")
     if (other_dataset not in (None, dataset)) or (other_hash and other_hash != chash):
         raise OutputBusyError(f"{out}: holds a dataset made from {other_dataset or 'another run'} with config "
                               f"{str(other_hash)[:12]}, not {dataset} with config {chash[:12]}; pass "

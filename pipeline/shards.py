@@ -70,6 +70,15 @@ def write_json_atomic(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def read_json_object(path: Path) -> dict | None:
+    """A JSON object from ``path``, or None when the file is missing, unreadable or not an object."""
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
 def split_member(name: str) -> tuple[str, str]:
     """('key', 'ext') of a member name; the key is everything before the first dot."""
     key, _, ext = name.partition(".")

@@ -54,11 +54,17 @@ def read_label_text(fs, path: str) -> str:
 SAFE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 
 
-def unsafe_key(key: str, where: str) -> QuarantineRow | None:
-    """A quarantine row when ``key`` holds a character some reader treats specially (webdataset
-    splits a key at its first dot; '/' and blanks change paths), else None. Real VIGOR and DReSS-D
-    panorama ids use letters, digits, '_' and '-' only."""
+def refuse_unsafe_key(key: str, where: str, refused: set[str], quarantine: list) -> int | None:
+    """None when ``key`` is safe for every reader; else quarantine it once (``unsafe_key``) and
+    return how many new inputs that is (1 the first time, 0 when another split file lists it again).
+
+    Webdataset splits a key at its first dot and '/' or blanks change paths; real VIGOR and
+    DReSS-D panorama ids use letters, digits, '_' and '-' only."""
     if SAFE_KEY.fullmatch(key):
         return None
-    return QuarantineRow(key, where, "unsafe_key", f"{where}: key {key!r} may hold only letters, digits, '_' "
-                                                   "and '-' (webdataset splits keys at dots)")
+    if key in refused:
+        return 0
+    refused.add(key)
+    quarantine.append(QuarantineRow(key, where, "unsafe_key", f"{where}: key {key!r} may hold only letters, "
+                                                              "digits, '_' and '-' (webdataset splits keys at dots)"))
+    return 1

@@ -17,7 +17,13 @@ import hashlib
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles, read_label_text, unsafe_key
+from pipeline.sources.common import (
+    file_names,
+    missing_protocol_splits,
+    protocol_roles,
+    read_label_text,
+    refuse_unsafe_key,
+)
 from pipeline.sources.vigor import LayoutError, SourceIndex, _join
 
 CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
@@ -91,11 +97,8 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
                     continue
                 panoid = parts[1]
                 key = f"{city}_{panoid}"
-                if (bad := unsafe_key(key, where)) is not None:
-                    if key not in refused:  # one input, however many split files list it
-                        refused.add(key)
-                        inputs += 1
-                        quarantine.append(bad)
+                if (counted := refuse_unsafe_key(key, where, refused, quarantine)) is not None:
+                    inputs += counted
                     continue
                 if accept is not None and key not in accept and pano not in accept:
                     continue

@@ -12,7 +12,13 @@ from dataclasses import dataclass, field
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import file_names, missing_protocol_splits, protocol_roles, read_label_text, unsafe_key
+from pipeline.sources.common import (
+    file_names,
+    missing_protocol_splits,
+    protocol_roles,
+    read_label_text,
+    refuse_unsafe_key,
+)
 from viewbridge import geometry
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
@@ -129,11 +135,8 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                     continue
                 panoid = pano.split(",")[0]
                 key = f"{city}_{panoid}"
-                if (bad := unsafe_key(key, where)) is not None:
-                    if key not in refused:  # one input, however many split files list it
-                        refused.add(key)
-                        inputs += 1
-                        quarantine.append(bad)
+                if (counted := refuse_unsafe_key(key, where, refused, quarantine)) is not None:
+                    inputs += counted
                     continue
                 if panoid in seen_here or (role != "all" and panoid in entries
                                            and entries[panoid].get("same_area")):
