@@ -56,8 +56,10 @@ def run_demo(out: Path, panoramas: int, workers: int) -> None:
     click.echo("[5/6] train (tiny configuration, 2 epochs) from the stream")
     cfg = train_config(TINY_TRAIN, ("train.epochs=2",))
     run_train(str(data / "manifest.json"), "same_area/train", cfg, str(out / "run"), log=click.echo)
-    click.echo("[6/6] evaluate")
+    click.echo("[6/6] evaluate (unknown orientation: DINOv2 on the pixel-rolled panoramas, as the paper)")
+    online = train_config(TINY_TRAIN, ("backbone.source=online", f"backbone.weights={models['dinov2']}",
+                                       "backbone.pano_input=[182,364]", "backbone.sat_input=[182,182]"))
     rows = [run_evaluate(str(data / "manifest.json"), "same_area/test", str(out / "run" / "last.pt"), ori, False,
-                         cfg, None)[0] for ori in ("known", "unknown")]
+                         setting, None)[0] for ori, setting in (("known", cfg), ("unknown", online))]
     click.echo(format_results(rows))
     click.echo(f"demo: everything is under {out}/ (a 2-epoch tiny model localises no better than the crop centre)")

@@ -18,3 +18,4 @@ def test_demo_end_to_end(tmp_path):
     for png in ("vigor_sample.png", "cvfm_sample.png"):
         assert cv2.imread(str(tmp_path / png)) is not None
     assert run.stdout.count("verify OK") == 2 and "loc mean" in run.stdout
+    assert "unknown  no     solve  pixel" in run.stdout  # rotated rows: DINOv2 on the rolled pixels
