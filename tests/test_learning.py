@@ -1,10 +1,10 @@
 """Training learns: a small configuration, trained on CPU through the real stream, localizes
-held-out panoramas to below half of the error of predicting the crop centre.
+held-out panoramas well below half of the error of predicting the crop centre.
 
 `configs/train/wide.yaml` on a 500-panorama world (379 train / 100 held-out panoramas, rendered at
-half VIGOR's panorama size), 1200 steps: 0.395 of the crop-centre error with RANSAC and 0.61 without
-(training seeds 0-3: 0.39-0.46 and 0.61-0.65, BENCHMARKS.md). About 5 minutes on 2 cores, 3.5 of
-them the training steps.
+half VIGOR's panorama size), 2400 steps: 0.36 of the crop-centre error with RANSAC and 0.57 without on
+this world (seed 0); 0.42 / 0.67 and 0.28 / 0.50 on world seeds 1 and 2 (BENCHMARKS.md,
+`bench/learning_seeds.py`). About 6 minutes on 2 cores, 4 of them the training steps.
 """
 
 from pathlib import Path
@@ -36,7 +36,7 @@ def featured_world(tiny_models, tmp_path_factory):
     return out
 
 
-@pytest.mark.timeout(900)  # world, training and evaluation: about 300 s here (the suite: 600 s)
+@pytest.mark.timeout(1200)  # world, training and evaluation: about 360 s here (the suite: 600 s)
 def test_wide_config_halves_the_crop_centre_error_on_held_out_panoramas(featured_world, tmp_path):
     torch.set_num_threads(2)
     manifest = str(featured_world / "manifest.json")
@@ -46,5 +46,5 @@ def test_wide_config_halves_the_crop_centre_error_on_held_out_panoramas(featured
     plain, _ = run_evaluate(manifest, "same_area/test", checkpoint, "known", False, cfg, None)
     ransac, _ = run_evaluate(manifest, "same_area/test", checkpoint, "known", True, cfg, None)
     assert plain["n"] == ransac["n"] == 100
-    assert ransac["loc_mean_m"] < 0.5 * ransac["centre_mean_m"], ransac
-    assert plain["loc_mean_m"] < 0.7 * plain["centre_mean_m"], plain
+    assert ransac["loc_mean_m"] < 0.45 * ransac["centre_mean_m"], ransac  # 0.36 measured
+    assert plain["loc_mean_m"] < 0.65 * plain["centre_mean_m"], plain  # 0.57 measured
