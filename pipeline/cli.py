@@ -148,6 +148,27 @@ def build_cvfm(root, out, max_distance, accept_list, fields_only, workers, sched
             no_progress, accept)
 
 
+@main.command("audit-labels")
+@click.option("--root", required=True, help="VIGOR root (local path or fsspec URL); label files alone are enough.")
+@click.option("--labels", default="auto", show_default=True, help="auto | corrected | original | <folder>")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for audit.parquet, "
+              "summary.csv and a histogram per city.")
+def audit_labels_cmd(root: str, labels: str, out: str) -> None:
+    """Re-derive every VIGOR label delta from the file names' coordinates and compare with the splits."""
+    from pathlib import Path
+
+    from pipeline.audit_labels import audit_labels, format_table, write_outputs
+    from pipeline.sources.vigor import LayoutError
+
+    try:
+        audit = audit_labels(root, labels)
+    except LayoutError as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(format_table(audit))
+    for path in write_outputs(audit, Path(out)):
+        click.echo(f"wrote {path}")
+
+
 @main.command()
 @click.argument("manifest")
 @click.option("--no-decode", is_flag=True, help="Check sizes and checksums only.")

@@ -45,7 +45,7 @@ def _join(base: str, *parts: str) -> str:
     return "/".join([base.rstrip("/"), *parts])
 
 
-def _label_folder(fs, base: str, labels: str) -> str:
+def label_folder(fs, base: str, labels: str) -> str:
     if labels in LABEL_FOLDERS:
         folder = _join(base, LABEL_FOLDERS[labels])
         if not fs.isdir(folder):
@@ -65,7 +65,7 @@ def _label_folder(fs, base: str, labels: str) -> str:
     return folder
 
 
-def _read_label_file(fs, folder: str, name: str) -> tuple[str, list[str]] | None:
+def read_label_file(fs, folder: str, name: str) -> tuple[str, list[str]] | None:
     """(path, lines) of ``name__corrected.txt`` or ``name.txt``; None if neither exists."""
     for candidate in (f"{name}__corrected.txt", f"{name}.txt"):
         path = _join(folder, candidate)
@@ -74,7 +74,7 @@ def _read_label_file(fs, folder: str, name: str) -> tuple[str, list[str]] | None
     return None
 
 
-def _parse_line(line: str):
+def parse_label_line(line: str):
     """(pano_name, [(sat_name, d_row, d_col)] * 4) or raise ValueError with a reason."""
     fields = line.split()
     if len(fields) != 13:
@@ -100,14 +100,14 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
     fs, base = fsspec.core.url_to_fs(root)
     if not fs.isdir(base):
         raise LayoutError(f"{root}: dataset root not found")
-    folder = _label_folder(fs, base, labels)
+    folder = label_folder(fs, base, labels)
     samples: list[Sample] = []
     quarantine: list[QuarantineRow] = []
     inputs = 0
     present, missing, fingerprint = [], [], hashlib.sha256()
     for city in CITIES:
         city_folder = _join(folder, city)
-        files = {role: _read_label_file(fs, city_folder, name) for role, name in LABEL_FILES.items()}
+        files = {role: read_label_file(fs, city_folder, name) for role, name in LABEL_FILES.items()}
         if not any(files.values()) or not fs.isdir(_join(base, city, "panorama")):
             missing.append(city)
             continue
@@ -127,7 +127,7 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                     continue
                 where = f"{path}:{lineno}"
                 try:
-                    pano, sat_list = _parse_line(line)
+                    pano, sat_list = parse_label_line(line)
                 except ValueError as err:
                     inputs += 1
                     quarantine.append(QuarantineRow(f"{city}:{line.split()[0] if line.split() else ''}",
