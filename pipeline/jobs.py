@@ -259,7 +259,7 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
         if overwrite:
             clean_output(out)
         else:
-            check_not_foreign(out, config["dataset"], chash)
+            check_not_foreign(out, config["dataset"], chash, source_index.info)
         return _prepare_locked(source_index, config, out, workers, scheduler, progress, on_client, hashes, chash)
 
 

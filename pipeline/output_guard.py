@@ -75,9 +75,18 @@ def output_lock(out: Path, dataset: str, chash: str):
             path.unlink(missing_ok=True)
 
 
-def check_not_foreign(out: Path, dataset: str, chash: str) -> None:
-    """Refuse an output folder that holds a dataset made from another dataset or config."""
+def check_not_foreign(out: Path, dataset: str, chash: str, source: dict | None = None) -> None:
+    """Refuse an output folder that holds a dataset made from another dataset or config, or from
+    other label files (``source``: this run's source info, with ``label_folder`` and
+    ``split_fingerprint``)."""
     found = read_json_object(out / "manifest.json")
+    earlier = found.get("source") if found else None
+    if source and isinstance(earlier, dict) and earlier.get("split_fingerprint") not in (
+            None, source.get("split_fingerprint")):
+        before, now = str(earlier.get("split_fingerprint"))[:12], str(source.get("split_fingerprint"))[:12]
+        raise OutputBusyError(f"{out}: was built from the labels in {earlier.get('label_folder')} (fingerprint "
+                              f"{before}); this run reads {source.get('label_folder')} (fingerprint {now}). "
+                              "Pass --overwrite to rebuild from these labels, or choose another --out")
     if found is None:
         marker = next(iter(sorted((out / "_commits" / "images").glob("*.json"))), None)
         found = read_json_object(marker) if marker else None

@@ -79,3 +79,19 @@ def test_rerun_redoes_a_kept_shard_changed_in_place_and_a_garbage_marker(vigor_w
     result = run_prepare(vigor_world, out)
     assert result.shards_done == 2 and result.counts["written"] == 32
     assert shard_bytes(out) == shard_bytes(small_dataset)
+
+
+def test_resume_or_new_stage_with_other_labels_is_refused(world_copy, small_dataset, tmp_path):
+    """The manifest records the label folder and each label file's sha256; a rerun that reads
+    another label version (same config, edited files) is refused with both named."""
+    manifest = json.loads((small_dataset / "manifest.json").read_text())
+    files = manifest["source"]["label_files"]
+    assert len(files) == 12 and all(len(v) == 64 for v in files.values())  # 4 cities x 3 split files
+    assert manifest["source"]["label_folder"].endswith("splits__corrected")
+    out = tmp_path / "out"
+    shutil.copytree(small_dataset, out)
+    label = world_copy / "splits__corrected" / "Chicago" / "same_area_balanced_train__corrected.txt"
+    label.write_text(label.read_text().replace(".0 ", ".5 ", 1))  # one delta moved half a pixel
+    with pytest.raises(OutputBusyError, match=r"built from the labels in .*splits__corrected .*this run reads"):
+        run_prepare(world_copy, out)
+    assert run_prepare(world_copy, out, overwrite=True).counts["written"] == 32

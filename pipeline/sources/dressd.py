@@ -66,7 +66,7 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
                           f"{', '.join(v + '.txt' for v in SPLIT_FILES.values())}, and <City>/panorama/, "
                           "<City>/depth/North/, <City>/sat_img/<panoid>/ beside it")
     samples, quarantine, inputs, accepted = [], [], 0, set()
-    present, missing, fingerprint = [], [], hashlib.sha256()
+    present, missing, fingerprint, label_files = [], [], hashlib.sha256(), {}
     for city in CITIES:
         split_folder = _join(base, SPLIT_DIR, city)
         if not fs.isdir(split_folder) or not fs.isdir(_join(base, city, "panorama")):
@@ -82,7 +82,9 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
             if not fs.isfile(path):
                 continue
             text = read_label_text(fs, path)
-            fingerprint.update(path.encode() + hashlib.sha256(text.encode()).digest())
+            digest = hashlib.sha256(text.encode())
+            fingerprint.update(path.encode() + digest.digest())
+            label_files[path] = digest.hexdigest()
             seen = set()
             for lineno, line in enumerate(text.splitlines(), 1):
                 if not line.strip():
@@ -144,7 +146,7 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
     info = {"root": root, "label_folder": _join(base, SPLIT_DIR), "cities": present,
             "missing_cities": missing,
             "missing_splits": missing_protocol_splits(present, CROSS_AREA_TRAIN, CROSS_AREA_TEST),
-            "split_fingerprint": fingerprint.hexdigest()}
+            "split_fingerprint": fingerprint.hexdigest(), "label_files": label_files}
     if accept is not None:
         info["accept_list_unmatched"] = sorted(accept - accepted)
     return SourceIndex(samples, quarantine, inputs, info)

@@ -104,7 +104,7 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
     samples: list[Sample] = []
     quarantine: list[QuarantineRow] = []
     inputs = 0
-    present, missing, fingerprint = [], [], hashlib.sha256()
+    present, missing, fingerprint, label_files = [], [], hashlib.sha256(), {}
     for city in CITIES:
         city_folder = _join(folder, city)
         files = {role: read_label_file(fs, city_folder, name) for role, name in LABEL_FILES.items()}
@@ -120,7 +120,9 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
             if files[role] is None:
                 continue
             path, lines = files[role]
-            fingerprint.update(path.encode() + hashlib.sha256("\n".join(lines).encode()).digest())
+            digest = hashlib.sha256("\n".join(lines).encode())
+            fingerprint.update(path.encode() + digest.digest())
+            label_files[path] = digest.hexdigest()
             seen_here: set[str] = set()
             for lineno, line in enumerate(lines, 1):
                 if not line.strip():
@@ -184,5 +186,5 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                           f"{folder} and images under <root>/<City>/panorama/")
     info = {"root": root, "label_folder": folder, "cities": present, "missing_cities": missing,
             "missing_splits": missing_protocol_splits(present, CROSS_AREA_TRAIN, CROSS_AREA_TEST),
-            "split_fingerprint": fingerprint.hexdigest()}
+            "split_fingerprint": fingerprint.hexdigest(), "label_files": label_files}
     return SourceIndex(samples, quarantine, inputs, info)
