@@ -148,6 +148,24 @@ def build_cvfm(root, out, max_distance, accept_list, fields_only, workers, sched
             no_progress, accept)
 
 
+@main.command()
+@click.argument("manifest")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for report.html and its pictures.")
+@click.option("--audit", "audit_dir", default=None, type=click.Path(exists=True, file_okay=False),
+              help="An `audit-labels` output folder: its table goes into the page.")
+@click.option("--thumbnails", default=8, show_default=True, help="Sampled samples to draw (their shards are read).")
+def report(manifest: str, out: str, audit_dir: str | None, thumbnails: int) -> None:
+    """One self-contained HTML page about a prepared dataset (VIGOR, DReSS-D or CVFM manifest)."""
+    from pipeline.manifest import ManifestError
+    from pipeline.report import build_report
+
+    try:
+        page = build_report(manifest, out, audit_dir, thumbnails)
+    except ManifestError as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(f"report: {page} (open it in a browser)")
+
+
 @main.command("audit-labels")
 @click.option("--root", required=True, help="VIGOR root (local path or fsspec URL); label files alone are enough.")
 @click.option("--labels", default="auto", show_default=True, help="auto | corrected | original | <folder>")

@@ -69,6 +69,8 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
     }
     if "rands" in sample.extra:
         row.update(shift_x_px=shift[0], shift_y_px=shift[1])
+    if "camera_height_m" in sample.extra:  # DReSS-D names carry the camera height
+        row["camera_height_m"] = sample.extra["camera_height_m"]
     if not with_images:
         return row, []
     codec = sat_cfg["codec"]

@@ -1,0 +1,192 @@
+"""`pipeline report`: one self-contained HTML page that shows a prepared dataset at a glance.
+
+The page reads the manifest and the index (never every shard): counts that reconcile, quarantine
+by reason with examples, the geometry of the crops, the stages, and a grid of sampled thumbnails
+(their shards only). Pictures are PNG files beside the page; it has no script and no external URL.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.inspect_sample import draw_cvfm, draw_panorama, draw_satellite, read_sample, stored_images
+from pipeline.manifest import load_manifest, table_url
+from pipeline.remote import read_parquet
+from pipeline.stages.cvfm import decode_field
+
+FULL_SIZE = {"vigor": (105214, "VIGOR's 105,214 panoramas"), "cvfm": (32509, "the paper's 32,509 CVFM pairs")}
+STYLE = """body{font-family:sans-serif;margin:24px;color:#222;max-width:1400px}
+table{border-collapse:collapse;margin:8px 0 18px}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
+th{background:#f0f0f0}td.l,th.l{text-align:left}.ok{color:#070}.bad{color:#b00}
+.grid{display:flex;flex-wrap:wrap;gap:10px}.grid figure{margin:0;width:420px}.grid img{width:100%}
+figcaption{font-size:12px;color:#555}h2{border-bottom:2px solid #ddd;padding-bottom:4px}"""
+
+
+def _table(header: list[str], rows: list[list], left: int = 1, check: str | None = None) -> str:
+    head = "".join(f'<th class="{"l" if i < left else ""}">{html.escape(str(h))}</th>' for i, h in enumerate(header))
+    body = []
+    for row in rows:
+        cells = []
+        for i, v in enumerate(row):
+            attr = f' data-check="{check}-{html.escape(str(row[0]))}-{html.escape(str(header[i]))}"' if check else ""
+            cells.append(f'<td class="{"l" if i < left else ""}"{attr}>{html.escape(str(v))}</td>')
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f"<table><tr>{head}</tr>{''.join(body)}</table>"
+
+
+def _png(path: Path, image: np.ndarray) -> str:
+    cv2.imwrite(str(path), image)
+    return path.name
+
+
+def heat_map(x: np.ndarray, y: np.ndarray, size: float, px: int = 240) -> np.ndarray:
+    """Where cameras fall in the crops: a 2-D histogram over the crop, bright = many."""
+    counts, _, _ = np.histogram2d(y, x, bins=48, range=[[0, size], [0, size]])
+    img = (255 * np.log1p(counts) / max(np.log1p(counts).max(), 1e-9)).astype(np.uint8)
+    img = cv2.applyColorMap(cv2.resize(img, (px, px), interpolation=cv2.INTER_NEAREST), cv2.COLORMAP_INFERNO)
+    cv2.drawMarker(img, (px // 2, px // 2), (255, 255, 255), cv2.MARKER_CROSS, 12, 1)
+    return img
+
+
+def histogram(values: np.ndarray, lo: float, hi: float, label: str, w: int = 360, h: int = 160) -> np.ndarray:
+    img = np.full((h, w, 3), 255, np.uint8)
+    counts, _ = np.histogram(values, bins=36, range=(lo, hi))
+    top = max(int(counts.max()), 1)
+    bar = (w - 20) / len(counts)
+    for i, c in enumerate(counts):
+        y = int((h - 40) * c / top)
+        cv2.rectangle(img, (int(10 + i * bar), h - 25 - y), (int(10 + (i + 1) * bar) - 1, h - 25), (180, 110, 30), -1)
+    cv2.putText(img, f"{label}: {lo:g} .. {hi:g}", (10, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1,
+                cv2.LINE_AA)
+    return img
+
+
+def _thumbnail(manifest_url: str, manifest: dict, key: str) -> np.ndarray:
+    """Panorama with north, crop with camera and heading, the height map; CVFM: the overlay."""
+    _, sample = read_sample(manifest_url, key)
+    meta = sample["json"]
+    if manifest["dataset"] == "cvfm":
+        pano, sat = stored_images(sample, manifest_url)
+        return draw_cvfm(pano, sat, *decode_field(sample["cvfm.npz"]))
+    pano, sat = stored_images(sample, manifest_url)
+    top = draw_panorama(pano, meta["yaw"])
+    panels = [draw_satellite(sat, meta)]
+    if "height.npy" in sample:
+        h = sample["height.npy"].astype(np.float32)
+        norm = np.clip((h - h.min()) / max(float(h.max() - h.min()), 1e-6) * 255, 0, 255).astype(np.uint8)
+        panels.append(cv2.applyColorMap(cv2.resize(norm, sat.shape[1::-1], interpolation=cv2.INTER_NEAREST),
+                                        cv2.COLORMAP_VIRIDIS))
+    row = np.concatenate(panels, axis=1)
+    scale = row.shape[1] / top.shape[1]
+    top = cv2.resize(top, (row.shape[1], int(top.shape[0] * scale)))
+    return np.concatenate([top, row], axis=0)
+
+
+def build_report(manifest_url: str, out: str | Path, audit_dir: str | None = None, thumbnails: int = 8) -> Path:
+    """Write ``out/report.html`` (and its pictures); returns the page's path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = load_manifest(manifest_url)
+    index = read_parquet(table_url(manifest_url, manifest, "index")).to_pylist()
+    quarantine = read_parquet(table_url(manifest_url, manifest, "quarantine")).to_pylist()
+    counts = manifest["counts"]
+    parts = [f"<h1>{html.escape(manifest['dataset'])} dataset report</h1>",
+             f"<p>{html.escape(manifest_url)}<br>format {html.escape(manifest['format'])}, config "
+             f"{manifest['config_hash'][:12]}, code {html.escape(str(manifest.get('code_version')))}, labels "
+             f"{html.escape(str(manifest['source'].get('label_folder')))}</p>"]
+    reconciled = (counts["input"] == counts["written"] + counts["quarantined"] and len(index) == counts["written"]
+                  and len(quarantine) == counts["quarantined"])
+    parts.append("<h2>Counts</h2>" + _table(
+        ["", "manifest", "tables"],
+        [["input", counts["input"], len(index) + len(quarantine)], ["written", counts["written"], len(index)],
+         ["quarantined", counts["quarantined"], len(quarantine)]], check="count"))
+    verdict = ("counts reconcile: input = written + quarantined, and the tables agree" if reconciled
+               else "counts do not reconcile")
+    parts.append(f'<p class="{"ok" if reconciled else "bad"}" data-check="reconciled">{verdict}</p>')
+    cities = sorted({r["city"] for r in index})
+    roles = ("train", "val", "test")
+    rows = [[c] + [sum(1 for r in index if r["city"] == c and r.get(p) == role) for p in ("same_area", "cross_area")
+                   for role in roles] + [sum(1 for r in index if r["city"] == c)] for c in cities]
+    parts.append("<h3>Per city and split</h3>" + _table(
+        ["city"] + [f"{p}/{role}" for p in ("same_area", "cross_area") for role in roles] + ["all"], rows,
+        check="city"))
+    groups = Counter(r["group"] for r in index)
+    parts.append("<h3>Per split group</h3>" + _table(["group", "samples"], sorted(groups.items())))
+    by_reason: dict[str, list[dict]] = {}
+    for q in quarantine:
+        by_reason.setdefault(q["reason"], []).append(q)
+    parts.append("<h2>Quarantined inputs</h2>" + (_table(
+        ["reason", "count", "examples (file named)"],
+        [[reason, len(qs), " | ".join(q["detail"] for q in qs[:3])] for reason, qs in sorted(by_reason.items())],
+        check="reason") if quarantine else "<p>none</p>"))
+    parts.append(_geometry(index, out))
+    parts.append(_stages(manifest))
+    if audit_dir:
+        with open(Path(audit_dir) / "summary.csv", newline="") as f:
+            audit = list(csv.DictReader(f))
+        parts.append("<h2>Label audit</h2>" + _table(
+            ["city", "split file", "kind", "count", "median px", "p99 px", "max px", "> 2 px"],
+            [[a["city"], a["split_file"], a["kind"], a["count"], f"{float(a['median_px']):.2f}",
+              f"{float(a['p99_px']):.2f}", f"{float(a['max_px']):.2f}", a["above_2px"]] for a in audit], left=3))
+    step = max(len(index) // max(thumbnails, 1), 1)
+    figures = []
+    for r in index[::step][:thumbnails]:
+        name = _png(out / f"thumb_{len(figures)}.png", _thumbnail(manifest_url, manifest, r["key"]))
+        figures.append(f'<figure><img src="{name}" alt="{html.escape(r["key"])}"><figcaption>{html.escape(r["key"])} '
+                       f'({html.escape(r["city"])}, yaw {r["yaw"]:.1f} deg)</figcaption></figure>')
+    parts.append("<h2>Samples</h2><p>panorama with north (red line), crop with camera and heading (red), the "
+                 "tile's valid box (white), height map when present</p>"
+                 f'<div class="grid">{"".join(figures)}</div>')
+    page = out / "report.html"
+    page.write_text(f"<!doctype html><html><head><meta charset=\"utf-8\"><title>{html.escape(manifest['dataset'])} "
+                    f"report</title><style>{STYLE}</style></head><body>{''.join(parts)}</body></html>")
+    return page
+
+
+def _geometry(index: list[dict], out: Path) -> str:
+    if not index:
+        return "<h2>Geometry</h2><p>no samples</p>"
+    rows = []
+    for city in sorted({r["city"] for r in index}):
+        rs = [r for r in index if r["city"] == city]
+        valid = [(r["sat_valid_x1"] - r["sat_valid_x0"]) * (r["sat_valid_y1"] - r["sat_valid_y0"]) / r["sat_size"] ** 2
+                 for r in rs]
+        rows.append([city, len(rs), f"{np.median([r['gsd'] for r in rs]):.3f}",
+                     f"{np.median([r['src_gsd'] for r in rs]):.4f}", f"{np.mean(valid):.3f}", f"{min(valid):.3f}"])
+    size = float(index[0]["sat_size"])
+    heat = _png(out / "cameras.png", heat_map(np.array([r["cam_x"] for r in index]),
+                                                np.array([r["cam_y"] for r in index]), size))
+    yaw = _png(out / "yaw.png", histogram(np.array([r["yaw"] for r in index]), -180, 180, "yaw (deg)"))
+    pictures = [f'<figure><img src="{heat}" alt="cameras"><figcaption>where cameras fall in the crops '
+                f'(cross: crop centre)</figcaption></figure>',
+                f'<figure><img src="{yaw}" alt="yaw"><figcaption>heading of the stored panoramas</figcaption></figure>']
+    if "camera_height_m" in index[0]:
+        heights = np.array([r["camera_height_m"] for r in index], float)
+        pictures.append(f'<figure><img src="{_png(out / "height.png", histogram(heights, 0, 5, "camera height (m)"))}" '
+                        'alt="camera height"><figcaption>camera heights</figcaption></figure>')
+    else:
+        pictures.append("<p>camera heights: not recorded in this layout</p>")
+    return ("<h2>Geometry</h2>" + _table(["city", "samples", "crop GSD m/px", "source GSD m/px", "valid share mean",
+                                          "valid share min"], rows)
+            + '<div class="grid">' + "".join(pictures) + "</div>")
+
+
+def _stages(manifest: dict) -> str:
+    per_sample = manifest.get("bytes_per_sample", {})
+    total = sum(per_sample.values())
+    rows = []
+    for member, spec in sorted(manifest["fields"].items()):
+        fidelity = spec.get("fidelity", {}).get("mean_cosine_to_fp32")
+        rows.append([member, spec["stage"], str(spec.get("model") or "-"), str(spec.get("weights_sha256") or "-")[:12],
+                     f"{fidelity:.5f}" if fidelity is not None else "-", f"{per_sample.get(member, 0) / 1e3:.1f}"])
+    full = FULL_SIZE.get(manifest["dataset"])
+    estimate = (f"<p>about {total / 1e3:.0f} kB per sample: {total * full[0] / 1e9:.1f} GB for {full[1]}</p>"
+                if full and total else "")
+    return "<h2>Stages</h2><p>" + ", ".join(manifest["stages"]) + "</p>" + _table(
+        ["member", "stage", "model", "weights sha256", "cosine to fp32", "kB / sample"], rows, left=4) + estimate

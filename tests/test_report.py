@@ -1,0 +1,93 @@
+"""`pipeline report`: rendered by a real headless Chromium; no console message, no request that
+leaves the report's folder, and the counts it shows are the index's."""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pyarrow.parquet as pq
+import pytest
+
+from tests.conftest import model_config, run_prepare, run_source
+
+PIPELINE = str(Path(sys.executable).parent / "pipeline")
+BROWSER = shutil.which("chromium-headless-shell") or shutil.which("chromium")
+ARTEFACTS = Path(os.environ.get("VB_TEST_ARTEFACTS", Path(__file__).resolve().parents[1] / ".test-artefacts"))
+
+
+def _render(page: Path, shot: Path, tmp: Path) -> tuple[str, str, set[str]]:
+    """(stderr console lines, the DOM after load, every URL the browser requested)."""
+    assert BROWSER, ".ci/run installs chromium-headless-shell (Debian); install it to run this test"
+    net = tmp / "net.json"
+    common = [BROWSER, "--no-sandbox", "--disable-gpu", "--hide-scrollbars", f"--user-data-dir={tmp / 'profile'}",
+              "--host-resolver-rules=MAP * ~NOTFOUND"]  # a request that would leave is logged, never sent
+    shot_run = subprocess.run([*common, f"--screenshot={shot}", "--window-size=1400,2400", "--enable-logging=stderr",
+                               "--v=0", f"--log-net-log={net}", page.as_uri()], capture_output=True, text=True,
+                              timeout=120)
+    dom = subprocess.run([*common, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120).stdout
+    events = json.loads(net.read_text())["events"]
+    urls = {e["params"]["url"] for e in events if "url" in e.get("params", {})}
+    console = [line for line in shot_run.stderr.splitlines() if "CONSOLE" in line]
+    return "\n".join(console), dom, urls
+
+
+@pytest.fixture(scope="module")
+def featured_dataset(vigor_world, tiny_models, tmp_path_factory):
+    """The world with one truncated panorama, prepared with images, DINOv2 and heights."""
+    root = tmp_path_factory.mktemp("report_world") / "world"
+    shutil.copytree(vigor_world, root)
+    pano = sorted((root / "Seattle" / "panorama").iterdir())[0]
+    pano.write_bytes(pano.read_bytes()[:1000])
+    out = tmp_path_factory.mktemp("report_ds")
+    run_prepare(root, out, model_config(tiny_models, "max_error_rate=1.0"), stages=("images", "dinov2", "height"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def cvfm_pairs(dressd_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report_cvfm")
+    run_source("cvfm", dressd_world, out, "shard_size=4", "pano.height=256", "pano.width=512", "sat.size=320",
+               "sat.gsd=0.24")
+    return out
+
+
+@pytest.mark.parametrize("which", ["vigor", "cvfm"])
+def test_report_renders_in_a_browser_with_the_index_counts(which, featured_dataset, cvfm_pairs, tmp_path):
+    manifest = (featured_dataset if which == "vigor" else cvfm_pairs) / "manifest.json"
+    out = tmp_path / "report"
+    audit = tmp_path / "audit"
+    if which == "vigor":
+        subprocess.run([PIPELINE, "audit-labels", "--root", str(json.loads(manifest.read_text())["source"]["root"]),
+                        "--out", str(audit)], check=True, capture_output=True, timeout=300)
+    run = subprocess.run([PIPELINE, "report", str(manifest), "--out", str(out), "--thumbnails", "4",
+                          *(("--audit", str(audit)) if which == "vigor" else ())],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    page = out / "report.html"
+    ARTEFACTS.mkdir(parents=True, exist_ok=True)
+    shot = ARTEFACTS / f"report-{which}.png"
+    console, dom, urls = _render(page, shot, tmp_path)
+    assert console == ""  # no script, no error, no warning
+    pictures = re.findall(r'src="([^"]+)"', dom)
+    assert pictures and all("/" not in p and ":" not in p and (out / p).is_file() for p in pictures), pictures
+    assert urls == set(), urls  # no network request (file:// reads inside the folder are not logged)
+    control = tmp_path / "control.html"  # the same check sees a page that does reach out
+    control.write_text('<html><body><img src="https://example.invalid/x.png"></body></html>')
+    assert "https://example.invalid/x.png" in _render(control, tmp_path / "control.png", tmp_path)[2]
+    image = cv2.imread(str(shot))
+    assert image is not None and image.shape[:2] == (2400, 1400) and image.std() > 10
+    index = pq.read_table(manifest.parent / "index.parquet").to_pylist()
+    shown = dict(re.findall(r'data-check="count-(\w+)-tables">(\d+)<', dom))
+    assert int(shown["written"]) == len(index)
+    assert int(shown["quarantined"]) == pq.read_table(manifest.parent / "quarantine.parquet").num_rows
+    per_city = dict(re.findall(r'data-check="city-(\w+)-all">(\d+)<', dom))
+    assert {c: int(n) for c, n in per_city.items()} == {c: sum(r["city"] == c for r in index)
+                                                         for c in {r["city"] for r in index}}
+    assert "counts reconcile" in dom and dom.count("<figure><img") >= 4
+    if which == "vigor":
+        assert "Label audit" in dom and "semi-positive" in dom
