@@ -91,3 +91,33 @@ def test_report_renders_in_a_browser_with_the_index_counts(which, featured_datas
     assert "counts reconcile" in dom and dom.count("<figure><img") >= 4
     if which == "vigor":
         assert "Label audit" in dom and "semi-positive" in dom
+
+
+def test_report_and_audit_over_http(featured_dataset, vigor_world, tmp_path):
+    """Both tools read through fsspec: an HTTP mirror gives the local figures."""
+    import functools
+    import threading
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+    from pipeline.audit_labels import audit_labels
+    from pipeline.report import build_report
+
+    class Quiet(SimpleHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+    servers = []
+    for folder in (featured_dataset, vigor_world):
+        server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(folder)))
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        servers.append(server)
+    data_url, world_url = (f"http://127.0.0.1:{s.server_address[1]}" for s in servers)
+    try:
+        remote, local = audit_labels(world_url), audit_labels(str(vigor_world))
+        assert remote.summary() == local.summary() and len(remote.rows) == len(local.rows) > 0
+        page = build_report(f"{data_url}/manifest.json", tmp_path / "report", thumbnails=2)
+        written = re.search(r'data-check="count-written-tables">(\d+)<', page.read_text()).group(1)
+        assert int(written) == pq.read_table(featured_dataset / "index.parquet").num_rows
+    finally:
+        for server in servers:
+            server.shutdown()
