@@ -66,16 +66,18 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
 @click.option("--depth-model", "depth_path", default=None, help="Depth Anything V2 weights folder.")
 @click.option("--overwrite", is_flag=True, help="Discard earlier output instead of resuming.")
 @click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
+@click.option("--dry-run", is_flag=True, help="Read the layout and labels, name what is missing, print the plan "
+              "with bytes and time estimated from a few sampled inputs; write nothing.")
 def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labels,
-            max_error_rate, stages, dinov2_path, depth_path, overwrite, no_progress) -> None:
+            max_error_rate, stages, dinov2_path, depth_path, overwrite, no_progress, dry_run) -> None:
     """Preprocess a dataset into sharded WebDataset tars with Parquet indexes and a manifest."""
     overrides = tuple(overrides) + ((f"labels={labels}",) if labels else ())
     run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_error_rate, stages,
-            dinov2_path, depth_path, overwrite, no_progress)
+            dinov2_path, depth_path, overwrite, no_progress, dry_run=dry_run)
 
 
 def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_error_rate, stages,
-            dinov2_path, depth_path, overwrite, no_progress, accept=None) -> None:
+            dinov2_path, depth_path, overwrite, no_progress, accept=None, dry_run: bool = False) -> None:
     """Shared body of `prepare` and `build-cvfm`: config, source, the Dask job, the summary."""
     from pipeline.config import ConfigError, load_config
     from pipeline.jobs import prepare as run_prepare
@@ -98,6 +100,12 @@ def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_
         source = read_source(dataset, root, config, accept)
     except LayoutError as err:
         raise click.ClickException(str(err)) from None
+    stage_list = tuple(s.strip() for s in stages.split(",") if s.strip())
+    if dry_run:
+        from pipeline.preflight import format_plan, preflight
+
+        click.echo(format_plan(preflight(source, config, stage_list, workers)))
+        return
 
     def show_dashboard(client) -> None:
         link = getattr(client, "dashboard_link", None)
@@ -107,7 +115,7 @@ def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_
     try:
         result = run_prepare(source, config, out, workers=workers, scheduler=scheduler,
                              overwrite=overwrite, progress=not no_progress, on_client=show_dashboard,
-                             stages=tuple(s.strip() for s in stages.split(",") if s.strip()))
+                             stages=stage_list)
     except (ModelError, ValueError) as err:
         raise click.ClickException(str(err)) from None
     click.echo(format_summary(result, dataset))
