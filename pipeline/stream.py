@@ -71,6 +71,7 @@ class StreamConfig:
     decode_threads: int = 1  # decode a batch's samples in threads (OpenCV releases the GIL)
     verify: str = "once"  # local shards: "once" (re-hash only when changed) | "always"
     headings: str = "random"  # random: drawn per (seed, epoch, key) | frozen: frozen_heading_change(key, orientation)
+    dequantize: str = "cpu"  # int8 tokens: cpu (float16 batches) | device (int8 + <field>_scale; viewbridge.batch)
 
     def __post_init__(self):
         """Refuse argument values the stream cannot honour, saying what is allowed."""
@@ -81,6 +82,7 @@ class StreamConfig:
             (self.verify in ("once", "always"), f"verify={self.verify!r}: expected 'once' or 'always'"),
             (self.even in ("pad", "drop"), f"even={self.even!r}: expected 'pad' or 'drop'"),
             (self.headings in ("random", "frozen"), f"headings={self.headings!r}: expected 'random' or 'frozen'"),
+            (self.dequantize in ("cpu", "device"), f"dequantize={self.dequantize!r}: expected 'cpu' or 'device'"),
         )
         for ok, message in checks:
             if not ok:
@@ -407,7 +409,9 @@ def decode_sample(item: dict, members: dict[str, str], config: StreamConfig, epo
         elif f != "meta":
             out[f] = decode_member(ext, raw[ext], rgb=True)
             scale = f"{f}.scale.npy"
-            if scale in raw:
+            if scale in raw and config.dequantize == "device":  # int8 + scales travel; the model's device multiplies
+                out[f"{f}_scale"] = decode_member(scale, raw[scale])
+            elif scale in raw:
                 out[f] = decode_tokens(out[f], decode_member(scale, raw[scale])).astype(np.float16)
     yaw = float(meta["yaw"])
     if yaw_limit(config.orientation) > 0:
@@ -437,8 +441,9 @@ def roll_views(sample: dict, meta: dict, config: StreamConfig, epoch: int) -> fl
     width = meta["pano_width"]
     units = sample["grd_dino"].shape[1] if "grd_dino" in sample else width
     shift = roll_columns(sample["key"], config, epoch, units)
-    if "grd_dino" in sample:
-        sample["grd_dino"] = np.roll(sample["grd_dino"], shift, axis=1)
+    for f in ("grd_dino", "grd_dino_scale"):
+        if f in sample:
+            sample[f] = np.roll(sample[f], shift, axis=1)
     if "pano" in sample:
         if (shift * width) % units:
             raise StreamError(f"panorama width {width} is not a multiple of its {units} token columns: "
@@ -508,9 +513,12 @@ def collate(samples: list[dict], pool: BufferPool | None, images: dict[str, torc
     metas = [s["meta"] for s in samples]
     batch: dict = {"key": [s["key"] for s in samples], "city": [m["city"] for m in metas],
                    "is_pad": torch.tensor([s["is_pad"] for s in samples]), **images}
-    for f in ("grd_dino", "sat_dino", "height"):  # float16 as stored: half the bytes to move
+    for f in ("grd_dino", "sat_dino", "height"):  # float16 as stored (or int8 + scales): the least to move
         if f in samples[0]:
-            batch[f] = stacked([np.asarray(s[f], np.float16) for s in samples], pool)
+            dtype = np.int8 if f"{f}_scale" in samples[0] else np.float16
+            batch[f] = stacked([np.asarray(s[f], dtype) for s in samples], pool)
+        if f"{f}_scale" in samples[0]:
+            batch[f"{f}_scale"] = stacked([s[f"{f}_scale"] for s in samples], pool)
     if "height_layer" in samples[0]:
         layers = np.stack([s["height_layer"] for s in samples]).astype(np.int64)
         batch["height_layer"] = torch.from_numpy(layers)
@@ -571,7 +579,8 @@ def open_stream(manifest_url: str, split: str, fields=("pano", "sat", "meta"), b
                 orientation: str = "known", rank: int | None = None, world_size: int | None = None,
                 even: str = "pad", cache_dir: str | None = None, cache_bytes: int | None = None,
                 shuffle_buffer: int = 256, allow_unsafe: bool = False,
-                decode_threads: int = 1, verify: str = "once", headings: str = "random") -> StreamLoader:
+                decode_threads: int = 1, verify: str = "once", headings: str = "random",
+                dequantize: str = "cpu") -> StreamLoader:
     """A resumable, distributed-aware stream of batches over one split of a prepared dataset.
 
     ``num_workers`` DataLoader processes split the rank's samples; ``decode_threads`` decode a
@@ -583,5 +592,5 @@ def open_stream(manifest_url: str, split: str, fields=("pano", "sat", "meta"), b
                           shuffle=shuffle, seed=seed, orientation=str(orientation), even=even,
                           shuffle_buffer=shuffle_buffer, cache_dir=cache_dir, cache_bytes=cache_bytes,
                           allow_unsafe=allow_unsafe, decode_threads=decode_threads, verify=verify,
-                          headings=headings)
+                          headings=headings, dequantize=dequantize)
     return StreamLoader(config, epoch, num_workers, rank, world_size)

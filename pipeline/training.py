@@ -40,7 +40,7 @@ def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, 
                        seed=cfg["train"]["seed"], num_workers=s["num_workers"],
                        orientation=str(orientation or s["orientation"]), shuffle_buffer=s["shuffle_buffer"],
                        decode_threads=s["decode_threads"], rank=rank, world_size=world,
-                       headings="random" if shuffle else "frozen")
+                       headings="random" if shuffle else "frozen", dequantize=s["dequantize"])
 
 
 def check_inputs(manifest: dict, split: str, cfg: dict, fields=FIELDS) -> tuple[str, ...]:

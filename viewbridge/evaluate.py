@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from viewbridge import geometry
+from viewbridge.batch import batch_to
 from viewbridge.model.viewbridge import predicted_camera
 
 
@@ -21,7 +22,7 @@ def evaluate_loader(model, loader, device: str, use_ransac: bool = False, seed: 
     records = []
     solver = "given" if known_orientation and model.cfg.known_yaw == "given" else "solve"
     for batch in loader:
-        tensors = {k: v.to(device) for k, v in batch.items() if torch.is_tensor(v)}
+        tensors = {k: v for k, v in batch_to(batch, device).items() if torch.is_tensor(v)}
         out = model(tensors["grd_dino"], tensors["sat_dino"], tensors["gsd"], tensors["sat_size"],
                     use_ransac=use_ransac, generator=generator,
                     known_yaw=tensors["yaw"] if known_orientation else None)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from viewbridge.batch import batch_to
 from viewbridge.evaluate import evaluate_loader
 from viewbridge.losses import height_loss, matching_loss, vce_loss
 from viewbridge.model.config import ModelConfig
@@ -71,10 +72,6 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
         return cfg.lr
     span = max(cfg.max_steps - cfg.warmup_steps, 1)
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(step - cfg.warmup_steps, span) / span))
-
-
-def batch_to(batch: dict, device: str) -> dict:
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
 def losses(model, out: dict, batch: dict, cfg: TrainConfig, generator) -> dict:

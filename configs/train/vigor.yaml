@@ -50,6 +50,7 @@ stream:
   batch_size: 48           # the paper's batch (over all GPUs)
   num_workers: 4
   decode_threads: 1
+  dequantize: device       # int8 features: int8 + per-token scales to the device, multiplied there | cpu
   orientation: known       # known | unknown | 20 | 30
   shuffle_buffer: 256
   val_split: auto          # <protocol>/val for a <protocol>/train split | a split name | none
