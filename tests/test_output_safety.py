@@ -3,6 +3,7 @@
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -31,7 +32,11 @@ def test_second_job_on_one_folder_is_refused_while_the_first_completes(vigor_wor
         time.sleep(0.01)
     holder = json.loads((out / LOCK_NAME).read_text())
     assert holder["pid"] == first.pid
-    second = subprocess.run(_cmd(vigor_world, out, "shard_size=2"), capture_output=True, text=True, timeout=300)
+    os.kill(first.pid, signal.SIGSTOP)  # the first job is certainly still running while the second starts
+    try:
+        second = subprocess.run(_cmd(vigor_world, out, "shard_size=2"), capture_output=True, text=True, timeout=300)
+    finally:
+        os.kill(first.pid, signal.SIGCONT)
     assert second.returncode == 1 and f"pid {first.pid}" in second.stderr and "another prepare job" in second.stderr
     stdout, stderr = first.communicate(timeout=600)
     assert first.returncode == 0, stderr
