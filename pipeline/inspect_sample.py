@@ -32,14 +32,20 @@ def stored_images(sample: dict, manifest_url: str) -> tuple[np.ndarray, np.ndarr
     return sample["pano.jpg"], next(v for k, v in sample.items() if k.startswith("sat."))
 
 
-def read_sample(manifest_url: str, key: str) -> tuple[dict, dict]:
-    """(manifest, {ext: decoded member}) of one sample from every stage's shard."""
-    manifest = load_manifest(manifest_url)
-    index = read_parquet(table_url(manifest_url, manifest, "index"), columns=["key", "shard"])
-    hit = index.filter(pc.equal(index["key"], key))
-    if hit.num_rows == 0:
-        raise KeyError(f"{key!r} is not in {manifest_url} (see index.parquet for the keys)")
-    name = hit["shard"][0].as_py().rsplit("/", 1)[-1]
+def read_sample(manifest_url: str, key: str, manifest: dict | None = None,
+                shard: str | None = None) -> tuple[dict, dict]:
+    """(manifest, {ext: decoded member}) of one sample from every stage's shard.
+
+    A caller that already holds the manifest and the sample's index ``shard`` passes them, so
+    neither the manifest nor the index is read again."""
+    manifest = manifest or load_manifest(manifest_url)
+    if shard is None:
+        index = read_parquet(table_url(manifest_url, manifest, "index"), columns=["key", "shard"])
+        hit = index.filter(pc.equal(index["key"], key))
+        if hit.num_rows == 0:
+            raise KeyError(f"{key!r} is not in {manifest_url} (see index.parquet for the keys)")
+        shard = hit["shard"][0].as_py()
+    name = shard.rsplit("/", 1)[-1]
     sample: dict = {}
     for shard in manifest["shards"]:
         if shard["url"].rsplit("/", 1)[-1] != name:

@@ -111,9 +111,10 @@ def preflight(source_index, config: dict, stages: tuple[str, ...], workers: int,
         protocol, role = name.split("/")
         per_split[name] = sum(1 for s in samples if s.roles.get(protocol) == role)
     missing = [q for q in source_index.quarantine if q.reason == "missing_file"]
+    shard_sizes = [len(p.samples) for p in plan_shards(samples, int(config["shard_size"]))]
     images = measure_images(samples, config, measure)
     plan = {"samples": len(samples), "inputs": source_index.inputs, "per_split": per_split,
-            "shards": len(plan_shards(samples, int(config["shard_size"]))), "label_folder":
+            "shards": len(shard_sizes), "label_folder":
             source_index.info.get("label_folder"), "cities": source_index.info.get("cities", []),
             "missing_cities": source_index.info.get("missing_cities", []),
             "missing_splits": source_index.info.get("missing_splits", []),
@@ -127,7 +128,6 @@ def preflight(source_index, config: dict, stages: tuple[str, ...], workers: int,
         nbytes, what = model_stage_bytes(config, stage)
         plan["stages"][stage] = {"bytes_per_sample": nbytes, "width": what,
                                  "seconds_per_sample": model_seconds(config, stage)}
-    shard_sizes = [len(p.samples) for p in plan_shards(samples, int(config["shard_size"]))]
     written = len(samples)
     plan["bytes_total"] = sum(shard_file_bytes(n * (s["bytes_per_sample"] or 0)) for s in plan["stages"].values()
                               for n in shard_sizes)

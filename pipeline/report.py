@@ -67,9 +67,9 @@ def histogram(values: np.ndarray, lo: float, hi: float, label: str, w: int = 360
     return img
 
 
-def _thumbnail(manifest_url: str, manifest: dict, key: str) -> np.ndarray:
+def _thumbnail(manifest_url: str, manifest: dict, row: dict) -> np.ndarray:
     """Panorama with north, crop with camera and heading, the height map; CVFM: the overlay."""
-    _, sample = read_sample(manifest_url, key)
+    _, sample = read_sample(manifest_url, row["key"], manifest, row["shard"])
     meta = sample["json"]
     if manifest["dataset"] == "cvfm":
         pano, sat = stored_images(sample, manifest_url)
@@ -137,7 +137,7 @@ def build_report(manifest_url: str, out: str | Path, audit_dir: str | None = Non
     step = max(len(index) // max(thumbnails, 1), 1)
     figures = []
     for r in index[::step][:thumbnails]:
-        name = _png(out / f"thumb_{len(figures)}.png", _thumbnail(manifest_url, manifest, r["key"]))
+        name = _png(out / f"thumb_{len(figures)}.png", _thumbnail(manifest_url, manifest, r))
         figures.append(f'<figure><img src="{name}" alt="{html.escape(r["key"])}"><figcaption>{html.escape(r["key"])} '
                        f'({html.escape(r["city"])}, yaw {r["yaw"]:.1f} deg)</figcaption></figure>')
     parts.append("<h2>Samples</h2><p>panorama with north (red line), crop with camera and heading (red), the "
