@@ -10,10 +10,12 @@ import cv2
 import numpy as np
 import simplejpeg
 
+from viewbridge.errors import UserError
+
 cv2.setNumThreads(1)  # one decode per loader process; parallelism comes from the workers
 
 
-class MemberError(ValueError):
+class MemberError(UserError):
     pass
 
 

@@ -9,10 +9,12 @@ from pathlib import Path
 
 import yaml
 
+from viewbridge.errors import UserError
+
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     pass
 
 

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from pipeline.records import BadInput
+from viewbridge.errors import UserError
 
 JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
 PNG_SIG, PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
@@ -127,7 +128,7 @@ def encode(image: np.ndarray, codec: str, quality: int = 95, png_level: int = 3)
     elif codec == "png":
         ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, png_level])
     else:
-        raise ValueError(f"unknown codec {codec!r} (expected 'jpg' or 'png')")
+        raise UserError(f"unknown codec {codec!r} (expected 'jpg' or 'png')")
     if not ok:
         raise RuntimeError(f"OpenCV failed to encode a {image.shape} image as {codec}")
     return buf.tobytes()

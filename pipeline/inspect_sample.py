@@ -15,12 +15,13 @@ from pipeline.manifest import load_manifest, shard_url, table_url
 from pipeline.remote import read_parquet
 from pipeline.shards import iter_samples
 from viewbridge import geometry
+from viewbridge.errors import UserError
 
 COMPASS = {"N": 0.0, "E": 90.0, "S": 180.0, "W": -90.0}
 YELLOW, RED, GREEN, WHITE = (0, 255, 255), (0, 0, 255), (0, 200, 0), (255, 255, 255)
 
 
-class InspectError(Exception):
+class InspectError(UserError):
     """The sample cannot be drawn (the message says why)."""
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
-import os
 import shutil
 import time
 from collections import Counter, defaultdict
@@ -23,12 +22,14 @@ from tqdm import tqdm
 
 from pipeline import manifest as manifest_mod
 from pipeline import models
+from pipeline.atomic import atomic_write
 from pipeline.config import MODEL_STAGES, config_hash, stage_hash
 from pipeline.model_stages import build_model_shard
 from pipeline.output_guard import check_not_foreign, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.sample_builder import BUILDERS, quarantine_from, sample_json
 from pipeline.shards import read_json_object, write_json_atomic, write_tar
+from viewbridge.errors import UserError
 
 IMAGES = "images"
 
@@ -207,7 +208,7 @@ def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, str]:
         if stage == IMAGES:
             continue
         if stage not in MODEL_STAGES:
-            raise ValueError(f"unknown stage {stage!r}; known: images, {', '.join(MODEL_STAGES)}")
+            raise UserError(f"unknown stage {stage!r}; known: images, {', '.join(MODEL_STAGES)}")
         weights = config[stage]["weights"]
         if not weights:
             flag = {"dinov2": "--dinov2", "height": "--depth-model"}[stage]
@@ -330,6 +331,4 @@ def write_table(path: Path, rows: list[dict], columns: list[str]) -> None:
         table = pa.Table.from_pylist(rows)
     else:
         table = pa.table({c: pa.array([], pa.string()) for c in columns})
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: pq.write_table(table, tmp))

@@ -12,6 +12,7 @@ import jsonschema
 import pipeline
 from pipeline.records import SPLIT_NAMES
 from pipeline.remote import check_relative_url
+from viewbridge.errors import UserError
 
 FORMAT = "viewbridge-shards/1"
 SCHEMA_PATH = Path(__file__).resolve().parents[1] / "manifests" / "manifest.schema.json"
@@ -36,14 +37,15 @@ CVFM_FIELD = {
     "meaning": "CVFM correspondence field: depth pixel (i, j) is the ground point ((j + 0.5) W / w, "
                "(i + 0.5) H / h) of the stored panorama (w, h = depth_width, depth_height; W, H = "
                "pano_width, pano_height); (sat_x_dpx, sat_y_dpx)[i, j] is its point in the stored satellite "
-               "crop in tenths of a pixel; valid[i, j] = 1 where the depth is a hit, the horizontal distance is "
-               "<= max_distance_m and the point is inside the crop (the valid area)",
+               "crop in tenths of a pixel; valid[i, j] = 1 where the depth is a hit, the distance from the camera "
+               "centre (valid_distance: horizontal or 3d) is <= max_distance_m and the point is inside the crop "
+               "(the valid area)",
     "codec": "npz: sat_x_dpx, sat_y_dpx int16 (h, w), valid uint8 (h, w)", "frame": "satellite pixels",
     "stage": "images",
 }
 
 
-class ManifestError(ValueError):
+class ManifestError(UserError):
     pass
 
 
@@ -52,7 +54,7 @@ VIGOR_PANORAMAS = 105_214
 
 def stage_fields(config: dict, stage: str, markers: list[dict]) -> dict:
     """`fields` entries of a model stage, with what made them and their measured fidelity."""
-    from pipeline.models import weights_sha256
+    from pipeline.models import check_dinov2, weights_sha256
 
     cfg = config[stage]
     common = {"stage": stage, "model": cfg["weights"],
@@ -64,13 +66,15 @@ def stage_fields(config: dict, stage: str, markers: list[dict]) -> dict:
         fidelity = {"mean_cosine_to_fp32": cos_sum / max(tokens, 1),
                     "min_cosine_to_fp32": min((m["stats"].get("cos_min", 1.0) for m in markers),
                                               default=1.0)}
+        channels = int(check_dinov2(cfg["weights"])["hidden_size"])
         out = {}
         for member, view, size in (("grd_dino", "panorama", cfg["pano_input"]),
                                    ("sat_dino", "satellite crop", cfg["sat_input"])):
             h, w = size[0] // 14, size[1] // 14
             out[f"{member}.npy"] = {**common, "meaning": "DINOv2 last-layer normalised patch tokens "
                                     f"of the stored {view} (CLS and register tokens dropped)",
-                                    "dtype": cfg["dtype"], "shape": [h, w, "C"], "input_size": list(size),
+                                    "dtype": cfg["dtype"], "shape": [h, w, "C"], "channels": channels,
+                                    "input_size": list(size),
                                     "normalize": cfg["normalize"], "fidelity": fidelity,
                                     "frame": "token (i, j) covers input rows [14 i, 14 i + 14) "
                                              "and columns [14 j, 14 j + 14)"}

@@ -14,11 +14,13 @@ from pathlib import Path
 
 import torch
 
+from viewbridge.errors import UserError
+
 WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")
 DINOV2_TYPES = {"dinov2": "Dinov2Model", "dinov2_with_registers": "Dinov2WithRegistersModel"}
 
 
-class ModelError(ValueError):
+class ModelError(UserError):
     """A weights folder is missing, incomplete, or not the model the stage needs."""
 
 

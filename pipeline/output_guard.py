@@ -19,11 +19,12 @@ import time
 from pathlib import Path
 
 from pipeline.shards import read_json_object
+from viewbridge.errors import UserError
 
 LOCK_NAME = ".prepare.lock"
 
 
-class OutputBusyError(ValueError):
+class OutputBusyError(UserError):
     pass
 
 

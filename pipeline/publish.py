@@ -18,11 +18,13 @@ import posixpath
 import fsspec
 from tqdm import tqdm
 
+from pipeline.atomic import write_bytes_atomic
 from pipeline.manifest import TABLES, load_manifest, shard_url, table_url
 from pipeline.remote import fetch_verified, is_local, local_path, read_url, with_retries
+from viewbridge.errors import UserError
 
 
-class PublishError(ValueError):
+class PublishError(UserError):
     pass
 
 
@@ -37,11 +39,7 @@ def _write(url: str, data: bytes) -> None:
 def _write_last(url: str, data: bytes) -> None:
     """The manifest: atomically replaced on a local disk; one PUT elsewhere (atomic on object stores)."""
     if is_local(url):
-        path = local_path(url)
-        tmp = f"{path}.tmp-{os.getpid()}"
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
+        write_bytes_atomic(local_path(url), data)
     else:
         _write(url, data)
 

@@ -11,12 +11,13 @@ from urllib.parse import unquote
 
 import fsspec
 
-from pipeline.shards import temp_name
+from pipeline.atomic import write_bytes_atomic
+from viewbridge.errors import UserError
 
 TRANSIENT = (OSError, TimeoutError, ConnectionError)
 
 
-class UnsafeManifestError(ValueError):
+class UnsafeManifestError(UserError):
     """A manifest names something other than data (a command, a path outside the dataset)."""
 
 
@@ -113,9 +114,7 @@ class ShardCache:
             os.utime(path)
             return path
         data = fetch_verified(url, sha256, nbytes)
-        tmp = temp_name(path)
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        write_bytes_atomic(path, data)
         self.evict(keep=path)
         return path
 
@@ -181,9 +180,7 @@ class LocalVerifier:
         data = fetch_verified(url, sha256, nbytes)
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
-            tmp = temp_name(stamp)
-            tmp.write_text(self._signature(path))
-            os.replace(tmp, stamp)
+            write_bytes_atomic(stamp, self._signature(path).encode())
         except OSError:
             pass  # a read-only home: verification simply happens again next time
         import io

@@ -9,13 +9,13 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import tarfile
-import uuid
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from webdataset.tariterators import group_by_keys, tar_file_expander
+
+from pipeline.atomic import atomic_write, write_bytes_atomic
 
 TAR_MTIME = 0
 
@@ -38,36 +38,28 @@ class _HashingWriter(io.RawIOBase):
         return self.f.write(data)
 
 
-def temp_name(path: Path) -> Path:
-    """A unique sibling name for writing ``path`` before it is complete."""
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-
-
 def write_tar(path: Path, members: Iterable[tuple[str, bytes]]) -> tuple[int, str]:
     """Write members to ``path`` atomically; returns (bytes, sha256)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_name(path)
-    with open(tmp, "wb") as raw:
-        hw = _HashingWriter(raw)
-        with tarfile.open(fileobj=hw, mode="w", format=tarfile.GNU_FORMAT) as tar:
-            for name, data in members:
-                info = tarfile.TarInfo(name)
-                info.size, info.mtime, info.mode = len(data), TAR_MTIME, 0o444
-                info.uid = info.gid = 0
-                info.uname = info.gname = ""
-                tar.addfile(info, io.BytesIO(data))
-        raw.flush()
-        os.fsync(raw.fileno())
-    os.replace(tmp, path)
-    return hw.size, hw.sha.hexdigest()
+    written = {}
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as raw:
+            hw = written["hw"] = _HashingWriter(raw)
+            with tarfile.open(fileobj=hw, mode="w", format=tarfile.GNU_FORMAT) as tar:
+                for name, data in members:
+                    info = tarfile.TarInfo(name)
+                    info.size, info.mtime, info.mode = len(data), TAR_MTIME, 0o444
+                    info.uid = info.gid = 0
+                    info.uname = info.gname = ""
+                    tar.addfile(info, io.BytesIO(data))
+
+    atomic_write(path, write, fsync=True)
+    return written["hw"].size, written["hw"].sha.hexdigest()
 
 
 def write_json_atomic(path: Path, obj) -> None:
     """Write JSON under a temporary name and rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_name(path)
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    write_bytes_atomic(path, json.dumps(obj, indent=1, sort_keys=True).encode())
 
 
 def read_json_object(path: Path) -> dict | None:

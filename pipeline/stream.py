@@ -35,6 +35,7 @@ from pipeline.remote import LocalVerifier, ShardCache, check_inside, check_relat
 from pipeline.shards import iter_samples
 from pipeline.stages.features import decode_tokens
 from viewbridge import geometry
+from viewbridge.errors import UserError
 
 # Stream field -> the tar member extensions that can hold it.
 FIELD_MEMBERS = {
@@ -50,7 +51,7 @@ IMAGE_FIELDS = ("pano", "sat")  # decoded straight into the batch's uint8 buffer
 ORIENTATIONS = ("known", "unknown")
 
 
-class StreamError(ValueError):
+class StreamError(UserError):
     pass
 
 

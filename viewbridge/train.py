@@ -17,13 +17,14 @@ import numpy as np
 import torch
 
 from viewbridge.batch import batch_to
+from viewbridge.errors import UserError
 from viewbridge.evaluate import evaluate_loader
 from viewbridge.losses import height_loss, matching_loss, vce_loss
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
 
 
-class TrainConfigError(ValueError):
+class TrainConfigError(UserError):
     pass
 
 
@@ -59,7 +60,7 @@ class TrainConfig:
             raise TrainConfigError("train.lr_schedule=cosine decays to 0 at train.max_steps: set train.max_steps")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     pass
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from viewbridge.errors import UserError
+
 
 def read_source(dataset: str, root: str, config: dict, accept: set[str] | None = None):
     """The source index of ``root`` in the layout that ``dataset`` reads."""
@@ -14,4 +16,4 @@ def read_source(dataset: str, root: str, config: dict, accept: set[str] | None =
         from pipeline.sources.dressd import read_dressd
 
         return read_dressd(root, config["val_fraction"], config["split_seed"], accept)
-    raise ValueError(f"unknown dataset {dataset!r}")
+    raise UserError(f"unknown dataset {dataset!r}")

@@ -20,6 +20,7 @@ from pipeline.sources.common import (
     refuse_unsafe_key,
 )
 from viewbridge import geometry
+from viewbridge.errors import UserError
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
 CROSS_AREA_TRAIN = ("NewYork", "Seattle")
@@ -29,7 +30,7 @@ LABEL_FILES = {"train": "same_area_balanced_train", "test": "same_area_balanced_
 LABEL_FOLDERS = {"corrected": "splits__corrected", "original": "splits"}
 
 
-class LayoutError(Exception):
+class LayoutError(UserError):
     """The root does not hold the expected layout; the message says what is missing."""
 
 

@@ -6,6 +6,8 @@ import cv2
 import numpy as np
 import torch
 
+from viewbridge.errors import UserError
+
 IMAGENET_MEAN = np.float32([0.485, 0.456, 0.406])
 IMAGENET_STD = np.float32([0.229, 0.224, 0.225])
 PATCH = 14
@@ -27,7 +29,7 @@ def normalised(pixels: torch.Tensor, normalize: str) -> torch.Tensor:
     if normalize == "none":
         return pixels
     if normalize != "imagenet":
-        raise ValueError(f"normalize={normalize!r}: expected 'none' or 'imagenet'")
+        raise UserError(f"normalize={normalize!r}: expected 'none' or 'imagenet'")
     mean, std = (torch.tensor(v, device=pixels.device).view(1, 3, 1, 1) for v in (IMAGENET_MEAN, IMAGENET_STD))
     return (pixels - mean) / std
 
@@ -65,14 +67,14 @@ def encode_tokens(tokens: np.ndarray, dtype: str) -> dict[str, np.ndarray]:
         scale = np.maximum(scale, 1e-12).astype(np.float16)
         q = np.clip(np.round(tokens / scale.astype(np.float32)), -127, 127).astype(np.int8)
         return {"": q, ".scale": scale}
-    raise ValueError(f"feature dtype {dtype!r}: expected 'float16' or 'int8'")
+    raise UserError(f"feature dtype {dtype!r}: expected 'float16' or 'int8'")
 
 
 def decode_tokens(stored: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
     """Inverse of :func:`encode_tokens`, to float32."""
     if stored.dtype == np.int8:
         if scale is None:
-            raise ValueError("int8 tokens need their .scale member")
+            raise UserError("int8 tokens need their .scale member")
         return stored.astype(np.float32) * scale.astype(np.float32)
     return stored.astype(np.float32)
 

@@ -17,6 +17,7 @@ import torch
 
 from pipeline.stages.features import to_model_input
 from viewbridge import geometry
+from viewbridge.errors import UserError
 
 
 def model_input_size(hw: tuple[int, int], shorter: int = 518, multiple: int = 14) -> tuple[int, int]:
@@ -56,7 +57,7 @@ def inverse_depth_to_height(inv: np.ndarray, anchor_m: float = -3.0, scale_rule:
     elif scale_rule == "per_unit":
         scale = metres_per_unit
     else:
-        raise ValueError(f"scale_rule={scale_rule!r}: expected 'range' or 'per_unit'")
+        raise UserError(f"scale_rule={scale_rule!r}: expected 'range' or 'per_unit'")
     h = anchor_m + (inv - lo) * scale
     return (h if valid is None else np.where(valid, h, anchor_m)).astype(np.float32)
 

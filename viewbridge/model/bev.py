@@ -8,6 +8,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from viewbridge import geometry
+from viewbridge.errors import UserError
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.deformable import DeformableAttention
 from viewbridge.model.descriptor_head import FG2DescriptorHead
@@ -60,7 +61,7 @@ class SurfaceModel(nn.Module):
     def __init__(self, d_model: int, mode: str, heights: torch.Tensor, temperature: float = 0.05):
         super().__init__()
         if mode not in ("accumulated", "weighted", "max"):
-            raise ValueError(f"surface mode {mode!r}: expected accumulated, weighted or max")
+            raise UserError(f"surface mode {mode!r}: expected accumulated, weighted or max")
         self.mode, self.temperature = mode, temperature
         self.score = nn.Linear(d_model, 1)
         if mode == "accumulated":  # only this mode has a threshold (DDP refuses unused parameters)

@@ -6,6 +6,8 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass
 
+from viewbridge.errors import UserError
+
 
 @dataclass
 class ModelConfig:
@@ -38,9 +40,9 @@ class ModelConfig:
 
     def __post_init__(self):
         if self.known_yaw not in ("solve", "given"):
-            raise ValueError(f"model.known_yaw={self.known_yaw!r}: expected solve or given")
+            raise UserError(f"model.known_yaw={self.known_yaw!r}: expected solve or given")
         if self.head not in ("mlp", "fg2"):
-            raise ValueError(f"model.head={self.head!r}: expected mlp or fg2")
+            raise UserError(f"model.head={self.head!r}: expected mlp or fg2")
         self.head_channels = tuple(int(c) for c in self.head_channels)
 
     @classmethod

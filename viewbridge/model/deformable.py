@@ -11,6 +11,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from viewbridge.errors import UserError
+
 
 def sample_points(value: torch.Tensor, loc: torch.Tensor, wrap_x: bool) -> torch.Tensor:
     """Bilinear samples of ``value`` (N, C, H, W) at ``loc`` (N, Q, P, 2) in [0, 1] -> (N, C, Q, P)."""
@@ -31,7 +33,7 @@ class DeformableAttention(nn.Module):
     def __init__(self, d_model: int, heads: int, refs: int, points: int, wrap_x: bool):
         super().__init__()
         if d_model % heads:
-            raise ValueError(f"d_model {d_model} is not divisible by heads {heads}")
+            raise UserError(f"d_model {d_model} is not divisible by heads {heads}")
         self.h, self.r, self.k, self.wrap_x = heads, refs, points, wrap_x
         self.offsets = nn.Linear(d_model, heads * refs * points * 2)
         self.weights = nn.Linear(d_model, heads * refs * points)
