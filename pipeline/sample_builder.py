@@ -138,14 +138,14 @@ def build_cvfm_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[s
                          tuple(config["source_sizes"]["depth"]))
     sx, sy, dist, valid = cvfm.correspondence_field(
         depth, (row["pano_width"], row["pano_height"]), (row["cam_x"], row["cam_y"]), row["gsd"],
-        row["sat_size"], float(config["max_distance_m"]), row["yaw"])
+        row["sat_size"], float(config["max_distance_m"]), row["yaw"], config["valid_distance"])
     stats = cvfm.field_stats(dist, valid)
     if stats["valid_fraction"] < float(config["min_valid_fraction"]):
         raise BadInput("low_valid_area", f"{sample.extra['depth']}: {stats['valid_fraction']:.2%} of the "
                                          f"depth pixels are valid within {config['max_distance_m']} m "
                                          f"(min_valid_fraction {config['min_valid_fraction']})")
     row.update(stats, depth_height=depth.shape[0], depth_width=depth.shape[1],
-               max_distance_m=float(config["max_distance_m"]))
+               max_distance_m=float(config["max_distance_m"]), valid_distance=config["valid_distance"])
     return row, [*members, ("cvfm.npz", cvfm.encode_field(sx, sy, valid))]
 
 

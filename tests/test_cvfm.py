@@ -15,7 +15,7 @@ import pytest
 
 from pipeline.codecs import decode_member
 from pipeline.shards import iter_samples
-from pipeline.stages.cvfm import decode_field, depth_grid
+from pipeline.stages.cvfm import correspondence_field, decode_field, depth_grid
 from tests.conftest import run_source
 from viewbridge import geometry
 
@@ -306,7 +306,6 @@ def test_fields_only_build_matches_the_full_build(cvfm, dressd_world, tmp_path):
 
 
 def test_cached_ray_field_equals_the_geometry_projection():
-    from pipeline.stages.cvfm import correspondence_field
 
     rng = np.random.default_rng(0)
     depth = rng.uniform(1, 40, (64, 128)).astype(np.float32)
@@ -320,3 +319,15 @@ def test_cached_ray_field_equals_the_geometry_projection():
         np.testing.assert_allclose(sy[finite], ey[finite], atol=2e-3)
         np.testing.assert_allclose(dist[finite], ed[finite], atol=1e-4)
         assert not valid[~finite].any() and valid[finite].any()
+
+
+def test_valid_area_measured_in_3d_is_the_horizontal_area_minus_high_points():
+    depth = np.random.default_rng(1).uniform(2, 60, (64, 128)).astype(np.float32)
+    args = (depth, (512, 256), (320.0, 320.0), 0.12, 640, 30.0, 15.0)
+    *_, dist_h, valid_h = correspondence_field(*args)
+    *_, dist_3d, valid_3d = correspondence_field(*args, distance="3d")
+    np.testing.assert_array_equal(dist_3d, depth)
+    assert valid_3d.sum() < valid_h.sum() and not (valid_3d & ~valid_h).any()  # 3-D >= horizontal distance
+    assert (dist_3d[valid_3d] <= 30).all() and (dist_h[valid_h] <= 30).all()
+    with pytest.raises(ValueError, match="valid_distance"):
+        correspondence_field(*args, distance="slant")

@@ -16,6 +16,7 @@ import zipfile
 import numpy as np
 
 from viewbridge import geometry
+from viewbridge.errors import UserError
 
 DECI = 10.0
 HIST_BIN_M = 5.0
@@ -40,17 +41,25 @@ def ray_table(h: int, w: int, pano_wh: tuple[int, int], yaw_deg: float) -> tuple
     return east, north, np.hypot(east, north)
 
 
-def correspondence_field(range_m: np.ndarray, pano_wh: tuple[int, int], cam_xy: tuple[float, float],
-                         gsd: float, sat_size: int, max_distance_m: float, yaw_deg: float = 0.0):
-    """(sat_x, sat_y, horizontal distance, valid) on the depth grid; NaN ranges are invalid.
+DISTANCES = ("horizontal", "3d")
 
-    Equal to :func:`geometry.pano_to_sat` on the depth grid (float32 arithmetic).
+
+def correspondence_field(range_m: np.ndarray, pano_wh: tuple[int, int], cam_xy: tuple[float, float],
+                         gsd: float, sat_size: int, max_distance_m: float, yaw_deg: float = 0.0,
+                         distance: str = "horizontal"):
+    """(sat_x, sat_y, distance, valid) on the depth grid; NaN ranges are invalid.
+
+    ``distance`` of a point from the camera centre for the valid-area cut: ``horizontal`` (on the
+    satellite image's plane, the default) or ``3d`` (along the ray). Equal to
+    :func:`geometry.pano_to_sat` on the depth grid (float32 arithmetic).
     """
+    if distance not in DISTANCES:
+        raise UserError(f"valid_distance={distance!r}: expected one of {', '.join(DISTANCES)}")
     east, north, horizontal = ray_table(*range_m.shape, tuple(pano_wh), float(yaw_deg))
     metres_per_px = np.float32(1.0 / gsd)
     sx = range_m * east * metres_per_px + np.float32(cam_xy[0])
     sy = np.float32(cam_xy[1]) - range_m * north * metres_per_px
-    dist = range_m * horizontal
+    dist = range_m * horizontal if distance == "horizontal" else range_m
     with np.errstate(invalid="ignore"):  # NaN ranges compare False: invalid
         valid = (dist <= max_distance_m) & (sx >= 0) & (sx < sat_size) & (sy >= 0) & (sy < sat_size)
     return sx, sy, dist, valid
