@@ -72,34 +72,29 @@ def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labe
             max_error_rate, stages, dinov2_path, depth_path, overwrite, no_progress, dry_run) -> None:
     """Preprocess a dataset into sharded WebDataset tars with Parquet indexes and a manifest."""
     overrides = tuple(overrides) + ((f"labels={labels}",) if labels else ())
-    run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_error_rate, stages,
-            dinov2_path, depth_path, overwrite, no_progress, dry_run=dry_run)
+    run_job(dataset=dataset, root=root, out=out, workers=workers, scheduler=scheduler, config_path=config_path,
+            overrides=overrides, max_error_rate=max_error_rate, stages=stages, dinov2_path=dinov2_path,
+            depth_path=depth_path, overwrite=overwrite, no_progress=no_progress, dry_run=dry_run)
 
 
-def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_error_rate, stages,
-            dinov2_path, depth_path, overwrite, no_progress, accept=None, dry_run: bool = False) -> None:
+def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str | None, overrides: tuple[str, ...],
+            stages: str = "images", config_path: str | None = None, max_error_rate: float | None = None,
+            dinov2_path: str | None = None, depth_path: str | None = None, overwrite: bool = False,
+            no_progress: bool = False, accept: set[str] | None = None, dry_run: bool = False) -> None:
     """Shared body of `prepare` and `build-cvfm`: config, source, the Dask job, the summary."""
-    from pipeline.config import ConfigError, load_config
+    from pipeline.config import load_config
     from pipeline.jobs import prepare as run_prepare
-    from pipeline.models import ModelError
     from pipeline.sources import read_source
-    from pipeline.sources.vigor import LayoutError
     from pipeline.summary import format_summary
 
-    try:
-        config = load_config(dataset, config_path, overrides)
-    except ConfigError as err:
-        raise click.UsageError(str(err)) from None
+    config = load_config(dataset, config_path, overrides)
     if max_error_rate is not None:
         config["max_error_rate"] = max_error_rate
     if dinov2_path:
         config["dinov2"]["weights"] = dinov2_path
     if depth_path:
         config["height"]["weights"] = depth_path
-    try:
-        source = read_source(dataset, root, config, accept)
-    except LayoutError as err:
-        raise click.ClickException(str(err)) from None
+    source = read_source(dataset, root, config, accept)
     stage_list = tuple(s.strip() for s in stages.split(",") if s.strip())
     if dry_run:
         from pipeline.preflight import format_plan, preflight
@@ -112,12 +107,9 @@ def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_
         click.echo(f"dask: {client.scheduler.address} "
                    f"dashboard: {link if link else 'unavailable (pip install bokeh)'}", err=True)
 
-    try:
-        result = run_prepare(source, config, out, workers=workers, scheduler=scheduler,
-                             overwrite=overwrite, progress=not no_progress, on_client=show_dashboard,
-                             stages=stage_list)
-    except (ModelError, ValueError) as err:
-        raise click.ClickException(str(err)) from None
+    result = run_prepare(source, config, out, workers=workers, scheduler=scheduler,
+                         overwrite=overwrite, progress=not no_progress, on_client=show_dashboard,
+                         stages=stage_list)
     click.echo(format_summary(result, dataset))
     if source.info.get("accept_list_unmatched"):
         click.echo(f"  accept list: {len(source.info['accept_list_unmatched'])} entries match no pair",
@@ -130,19 +122,29 @@ def run_job(dataset, root, out, workers, scheduler, config_path, overrides, max_
 @click.option("--root", required=True, help="DReSS-D root (local path or fsspec URL).")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @click.option("--max-distance", type=float, default=None, help="Valid-area radius in metres (default 30).")
+@click.option("--valid-distance", type=click.Choice(["horizontal", "3d"]), default=None,
+              help="How the valid-area radius is measured from the camera centre (default horizontal; "
+                   "docs/fidelity.md).")
 @click.option("--accept-list", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Keep only these pairs: one key (<City>_<panoid>) or panorama file name a line.")
 @click.option("--fields-only", is_flag=True,
               help="Store fields and geometry without the images (the images' files are still checked); "
                    "about 2.3x faster (BENCHMARKS.md). `inspect` then has no pictures to draw on.")
+@click.option("--stages", default="images", show_default=True,
+              help="Comma-separated, as `prepare`: images,dinov2 caches the features a trained model reads "
+                   "(`pipeline predict-matches`).")
+@click.option("--dinov2", "dinov2_path", default=None, help="DINOv2 weights folder (Hugging Face layout).")
 @click.option("--workers", default=2, show_default=True)
 @click.option("--scheduler", default=None)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
 @click.option("--overwrite", is_flag=True)
 @click.option("--no-progress", is_flag=True)
-def build_cvfm(root, out, max_distance, accept_list, fields_only, workers, scheduler, overrides, overwrite,
-               no_progress) -> None:
-    """Build CVFM correspondence fields (ground pixel -> satellite pixel) from DReSS-D depth."""
+def build_cvfm(root, out, max_distance, valid_distance, accept_list, fields_only, stages, dinov2_path, workers,
+               scheduler, overrides, overwrite, no_progress) -> None:
+    """Build CVFM correspondence fields (ground pixel -> satellite pixel) from DReSS-D depth.
+
+    Panoramas and crops are stored at the model's input sizes (FG2's 714 x 1428 and 630 px at
+    0.12 m/px, configs/cvfm.yaml), so a model trained on VIGOR or DReSS-D reads them as they are."""
     from pathlib import Path
 
     accept = None
@@ -150,10 +152,14 @@ def build_cvfm(root, out, max_distance, accept_list, fields_only, workers, sched
         accept = {line.strip() for line in Path(accept_list).read_text().splitlines() if line.strip()}
     if max_distance is not None:
         overrides = (*overrides, f"max_distance_m={max_distance}")
+    if valid_distance:
+        overrides = (*overrides, f"valid_distance={valid_distance}")
     if fields_only:
         overrides = (*overrides, "store_images=false")
-    run_job("cvfm", root, out, workers, scheduler, None, overrides, None, "images", None, None, overwrite,
-            no_progress, accept)
+    if fields_only and stages != "images":
+        raise click.UsageError("--fields-only stores no images, so there is nothing for the model stages to read")
+    run_job(dataset="cvfm", root=root, out=out, workers=workers, scheduler=scheduler, overrides=overrides,
+            stages=stages, dinov2_path=dinov2_path, overwrite=overwrite, no_progress=no_progress, accept=accept)
 
 
 @main.command()
@@ -164,13 +170,9 @@ def build_cvfm(root, out, max_distance, accept_list, fields_only, workers, sched
 @click.option("--thumbnails", default=8, show_default=True, help="Sampled samples to draw (their shards are read).")
 def report(manifest: str, out: str, audit_dir: str | None, thumbnails: int) -> None:
     """One self-contained HTML page about a prepared dataset (VIGOR, DReSS-D or CVFM manifest)."""
-    from pipeline.manifest import ManifestError
     from pipeline.report import build_report
 
-    try:
-        page = build_report(manifest, out, audit_dir, thumbnails)
-    except ManifestError as err:
-        raise click.ClickException(str(err)) from None
+    page = build_report(manifest, out, audit_dir, thumbnails)
     click.echo(f"report: {page} (open it in a browser)")
 
 
@@ -184,12 +186,8 @@ def audit_labels_cmd(root: str, labels: str, out: str) -> None:
     from pathlib import Path
 
     from pipeline.audit_labels import audit_labels, format_table, write_outputs
-    from pipeline.sources.vigor import LayoutError
 
-    try:
-        audit = audit_labels(root, labels)
-    except LayoutError as err:
-        raise click.ClickException(str(err)) from None
+    audit = audit_labels(root, labels)
     click.echo(format_table(audit))
     for path in write_outputs(audit, Path(out)):
         click.echo(f"wrote {path}")
@@ -200,13 +198,9 @@ def audit_labels_cmd(root: str, labels: str, out: str) -> None:
 @click.option("--no-decode", is_flag=True, help="Check sizes and checksums only.")
 def verify(manifest: str, no_decode: bool) -> None:
     """Check a dataset's checksums, counts, schema, and that every sample decodes."""
-    from pipeline.manifest import ManifestError
     from pipeline.verify import verify as run_verify
 
-    try:
-        report = run_verify(manifest, decode=not no_decode, progress=True)
-    except ManifestError as err:
-        raise click.ClickException(str(err)) from None
+    report = run_verify(manifest, decode=not no_decode, progress=True)
     click.echo(f"verify: {report.shards} shards, {report.samples} samples, "
                f"{report.bytes / 1e6:.1f} MB")
     if not report.ok:
@@ -225,7 +219,7 @@ def verify(manifest: str, no_decode: bool) -> None:
 def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -> None:
     """Draw one sample: panorama with compass marks, satellite crop with camera and north;
     for CVFM, the ground pixels projected onto the satellite image (and matches, if given)."""
-    from pipeline.inspect_sample import InspectError, inspect_cvfm, inspect_images
+    from pipeline.inspect_sample import inspect_cvfm, inspect_images
     from pipeline.manifest import load_manifest
 
     if key is None:
@@ -240,8 +234,6 @@ def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -
             meta = inspect_images(manifest, key, out_png)
     except KeyError as err:
         raise click.ClickException(str(err.args[0])) from None
-    except InspectError as err:
-        raise click.ClickException(str(err)) from None
     click.echo(f"inspect: {key} ({meta['city']}) -> {out_png}")
 
 
@@ -263,13 +255,9 @@ def demo(out: str, panoramas: int, workers: int) -> None:
 @click.option("--to", "dest", required=True, help="Destination folder URL (s3://, gs://, file://, ...).")
 def publish(manifest: str, dest: str) -> None:
     """Upload a dataset, verify every shard at the destination, and write the manifest last."""
-    from pipeline.publish import PublishError
     from pipeline.publish import publish as run_publish
 
-    try:
-        info = run_publish(manifest, dest)
-    except PublishError as err:
-        raise click.ClickException(str(err)) from None
+    info = run_publish(manifest, dest)
     click.echo(f"publish: {info['shards']} shards ({info['reused']} already there), {info['bytes'] / 1e6:.1f} MB "
                f"-> {info['manifest']}")
 
@@ -292,26 +280,77 @@ def models_tiny(out: str, seed: int) -> None:
 
 @main.command("evaluate-matches")
 @click.option("--cvfm", "manifest", required=True, help="CVFM manifest (from `pipeline build-cvfm`).")
-@click.option("--matches", default=None, help="Parquet: key, rank, grd_x, grd_y, sat_x, sat_y, score.")
-@click.option("--dense", default=None, help="Dense mode: .npz with one (h, w, 2) field per key.")
+@click.option("--matches", multiple=True, metavar="[LABEL=]PARQUET",
+              help="Sparse matches (key, rank, grd_x, grd_y, sat_x, sat_y, score), e.g. from `pipeline "
+                   "predict-matches`; repeat to compare methods in one table (label: the file's stem).")
+@click.option("--dense", multiple=True, metavar="[LABEL=]NPZ",
+              help="Dense maps: .npz with one (h, w, 2) satellite-pixel field per key on the pair's depth grid "
+                   "(NaN = no prediction); repeatable.")
 @click.option("--n-matches", type=int, default=30, show_default=True, help="Top-N matches per pair.")
 @click.option("--topk-table", is_flag=True, help="Also N = 10, 20, ..., 100 (supplementary Tab. top-k).")
-@click.option("--out-csv", default=None, help="Write n_matches,pct_5px,pct_10px,pct_15px,valid.")
+@click.option("--out-csv", default=None,
+              help="Write method,n_matches,pct_5px,pct_10px,pct_15px,valid,recall_15px,predictions.")
 def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -> None:
-    """Score matches on CVFM: % correct within 5/10/15 satellite px, and Valid."""
-    from pipeline.evaluate_matches import TOPK_TABLE, EvaluationError, evaluate, format_table, write_csv
+    """Score matches on CVFM: % correct within 5/10/15 satellite px, and Valid (paper Tab. 3)."""
+    from pipeline.evaluate_matches import TOPK_TABLE, evaluate, format_table, write_csv
 
-    if bool(matches) == bool(dense):
-        raise click.UsageError("give exactly one of --matches and --dense")
+    if not matches and not dense:
+        raise click.UsageError("give --matches and/or --dense")
     n_values = tuple(sorted({n_matches, *TOPK_TABLE})) if topk_table else (n_matches,)
-    try:
-        scores, info = evaluate(manifest, matches, dense, n_values)
-    except EvaluationError as err:
-        raise click.ClickException(str(err)) from None
+    scores, info = evaluate(manifest, matches, dense, n_values)
     click.echo(format_table(scores, info))
     if out_csv:
         write_csv(out_csv, scores)
         click.echo(f"csv: {out_csv}")
+
+
+@main.command("predict-matches")
+@click.option("--cvfm", "manifest", required=True, help="CVFM manifest (`pipeline build-cvfm --stages images,dinov2`).")
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False), help="A run's last.pt.")
+@click.option("--out", "out_path", required=True,
+              help="Parquet of sparse matches (key, rank, grd_x, grd_y, sat_x, sat_y, score); with --dense an .npz.")
+@click.option("--n-matches", type=click.IntRange(1), default=30, show_default=True, help="Top-N matches per pair.")
+@click.option("--per-ground-cell", "policy", type=click.Choice(["all", "unique-ground"]), default="all",
+              show_default=True, help="all: the N largest refined probabilities (a ground cell may repeat); "
+                                      "unique-ground: each ground cell's best satellite cell, then the N best.")
+@click.option("--ransac", is_flag=True,
+              help="Dense: the pose from RANSAC (the paper's -Ransac rows); sparse matches do not use the pose.")
+@click.option("--key", "keys", multiple=True, help="Only these pairs (repeatable; default: all).")
+@click.option("--dinov2", "dinov2_path", default=None,
+              help="Online backbone: DINOv2 folder run on the stored images (default: the cached tokens).")
+@click.option("--dense", is_flag=True, help="Dense maps: every depth-grid pixel projected with the predicted pose.")
+@click.option("--depth-model", "depth_path", default=None,
+              help="Dense: Depth Anything V2 folder, run on the panoramas.")
+@click.option("--ground-depth", default=None,
+              help="Dense: .npz of depth-model outputs per key over the stored panorama (instead of --depth-model).")
+@click.option("--depth-convention", type=click.Choice(["auto", "disparity", "depth"]), default="auto",
+              show_default=True, help="Dense: disparity (relative models) or metric depth; auto reads the model.")
+@click.option("--max-depth", "max_depth_m", type=float, default=35.0, show_default=True,
+              help="Dense: drop points farther than this from the camera (3-D, metres).")
+@click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True)
+@click.option("--no-progress", is_flag=True)
+def predict_matches_cmd(manifest, checkpoint, out_path, n_matches, policy, ransac, keys, dinov2_path, dense,
+                        depth_path, ground_depth, depth_convention, max_depth_m, batch_size, no_progress) -> None:
+    """A trained model's matches on CVFM pairs: sparse top-N (paper Tab. 3) or dense maps (supplementary)."""
+    from pipeline.predict_matches import PredictOptions, predict, write_dense, write_sparse
+
+    opts = PredictOptions(n_matches=n_matches, policy=policy, ransac=ransac, keys=tuple(keys), dinov2=dinov2_path,
+                          dense=dense, depth_model=depth_path, ground_depth=ground_depth,
+                          depth_convention=depth_convention, max_depth_m=max_depth_m, batch_size=batch_size)
+    rows, fields, summary = predict(manifest, checkpoint, opts, progress=not no_progress)
+    if dense:
+        write_dense(out_path, fields)
+        click.echo(f"dense: {summary['pairs']} pairs, {summary['dense_predictions']} correspondences "
+                   f"(depth {summary['convention']}, median scale {summary['median_scale']:.4g} m per unit) "
+                   f"-> {out_path}")
+    else:
+        write_sparse(out_path, rows, summary)
+        click.echo(f"sparse: {summary['pairs']} pairs x {n_matches} matches ({policy}, solver {summary['solver']}) "
+                   f"-> {out_path}")
+
+
+VARIANTS = {"viewbridge": (),  # the paper's model: Surface Model (accumulated), SimRefiner, height loss
+            "fg2": ("model.surface=max", "model.refiner=false", "train.use_height_loss=false")}
 
 
 def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tuple[str, ...]:
@@ -330,19 +369,15 @@ def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tupl
 @click.option("--dinov2", "dinov2_path", default=None,
               help="Online backbone: compute DINOv2 tokens from the streamed images with this local folder "
                    "(default: the dataset's cached tokens).")
-def train_cmd(manifest, split, config_path, overrides, out, dinov2_path) -> None:
+@click.option("--variant", type=click.Choice(["viewbridge", "fg2"]), default="viewbridge", show_default=True,
+              help="fg2: the baseline of the paper's tables, FG2's model (max-confidence height layer, no "
+                   "SimRefiner, no height loss) trained by the same recipe.")
+def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant) -> None:
     """Train ViewBridge from streamed shards (DDP under torchrun; exact resume from OUT/last.pt)."""
-    from pipeline.config import ConfigError
-    from pipeline.models import ModelError
-    from pipeline.stream import StreamError
     from pipeline.training import run_train, train_config
-    from viewbridge.train import CheckpointError, TrainConfigError
 
-    try:
-        cfg = train_config(config_path, online_backbone(overrides, dinov2_path))
-        metrics = run_train(manifest, split, cfg, out, log=click.echo)
-    except (ConfigError, StreamError, CheckpointError, TrainConfigError, ModelError) as err:
-        raise click.ClickException(str(err)) from None
+    cfg = train_config(config_path, (*VARIANTS[variant], *online_backbone(overrides, dinov2_path)))
+    metrics = run_train(manifest, split, cfg, out, log=click.echo)
     click.echo(f"train: done -> {out}/last.pt, log {out}/train_log.csv, plot {out}/loss.png {metrics}")
 
 
@@ -367,34 +402,13 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path) -> None
 def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, overrides, out_csv,
                  out_dir, dinov2_path, approximate_roll) -> None:
     """Localization errors (metres, degrees), mean and median, in the layout of the paper's tables."""
-    import csv
+    from pipeline.training import evaluate_protocols, format_results, train_config, write_results_csv
 
-    from pipeline.config import ConfigError
-    from pipeline.models import ModelError
-    from pipeline.stream import StreamError
-    from pipeline.training import format_results, plot_samples, run_evaluate, train_config
-
-    try:
-        cfg = train_config(config_path, online_backbone(overrides, dinov2_path))
-        rows = []
-        for sp in split:
-            for ori in orientation:
-                for use_ransac in ((False, True) if ransac else (False,)):
-                    summary, records = run_evaluate(manifest, sp, checkpoint, ori, use_ransac, cfg, out_dir,
-                                                    approximate_roll)
-                    rows.append(summary)
-                    if out_dir and not rows[:-1]:
-                        plot_samples(records, manifest, f"{out_dir}/samples.png")
-    except (ConfigError, StreamError, KeyError, ModelError) as err:
-        raise click.ClickException(str(err)) from None
+    cfg = train_config(config_path, online_backbone(overrides, dinov2_path))
+    rows = evaluate_protocols(manifest, split, checkpoint, orientation, ransac, cfg, out_dir, approximate_roll)
     click.echo(format_results(rows))
     if out_csv:
-        cols = ["split", "orientation", "ransac", "solver", "roll", "n", "loc_mean_m", "loc_median_m",
-                "ori_mean_deg", "ori_median_deg"]
-        with open(out_csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
-            w.writeheader()
-            w.writerows(rows)
+        write_results_csv(out_csv, rows)
         click.echo(f"csv: {out_csv}")
 
 
@@ -409,6 +423,8 @@ def entry() -> None:
     import os
     import traceback
 
+    from viewbridge.errors import UserError
+
     code = 0
     try:
         main(standalone_mode=False)
@@ -417,6 +433,9 @@ def entry() -> None:
     except click.ClickException as err:
         err.show()
         code = err.exit_code
+    except UserError as err:  # bad input or settings: the message says what and where, no traceback
+        click.echo(f"Error: {err}", err=True)
+        code = 1
     except click.Abort:
         click.echo("Aborted!", err=True)
         code = 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+from dataclasses import replace
 
 import fsspec
 import numpy as np
@@ -13,13 +14,14 @@ from pipeline.manifest import load_manifest, shard_url
 from pipeline.remote import fetch_verified, read_parquet
 from pipeline.shards import iter_samples
 from pipeline.stages.cvfm import decode_field
+from viewbridge.errors import UserError
 from viewbridge.metrics import MatchScore, cvfm_scores, dense_scores
 
 COLUMNS = ("key", "rank", "grd_x", "grd_y", "sat_x", "sat_y", "score")
 TOPK_TABLE = tuple(range(10, 101, 10))
 
 
-class EvaluationError(ValueError):
+class EvaluationError(UserError):
     pass
 
 
@@ -65,34 +67,64 @@ def load_dense(path: str) -> dict:
         return {k: z[k].astype(np.float64) for k in z.files}
 
 
-def evaluate(manifest_url: str, matches: str | None = None, dense: str | None = None,
+def labelled(spec: str) -> tuple[str, str]:
+    """(method label, path) of ``LABEL=PATH`` or ``PATH`` (labelled by its file name's stem)."""
+    label, sep, path = spec.partition("=")
+    if sep and label and "/" not in label and ":" not in label:
+        return label, path
+    return spec.rsplit("/", 1)[-1].split(".")[0], spec
+
+
+def evaluate(manifest_url: str, matches: tuple[str, ...] = (), dense: tuple[str, ...] = (),
              n_values: tuple[int, ...] = (30,)) -> tuple[list[MatchScore], dict]:
+    """Scores of each labelled prediction file (``LABEL=PATH`` or ``PATH``), sparse and dense."""
     pairs, manifest = load_fields(manifest_url)
-    info = {"pairs": len(pairs), "gsd": manifest["config"]["sat"]["gsd"]}
-    if dense:
-        return [dense_scores(pairs, load_dense(dense))], info
-    predictions = load_predictions(matches)
-    info["unknown_keys"] = sorted(set(predictions) - set(pairs))
-    info["pairs_without_predictions"] = len(set(pairs) - set(predictions))
-    return [cvfm_scores(pairs, predictions, n) for n in n_values], info
+    info = {"pairs": len(pairs), "gsd": manifest["config"]["sat"]["gsd"], "unknown_keys": {},
+            "pairs_without_predictions": {}}
+    scores = []
+    for spec in matches:
+        label, path = labelled(spec)
+        predictions = load_predictions(path)
+        info["unknown_keys"][label] = sorted(set(predictions) - set(pairs))
+        info["pairs_without_predictions"][label] = len(set(pairs) - set(predictions))
+        scores += [replace(cvfm_scores(pairs, predictions, n), method=label) for n in n_values]
+    for spec in dense:
+        label, path = labelled(spec)
+        fields = load_dense(path)
+        info["unknown_keys"][label] = sorted(set(fields) - set(pairs))
+        info["pairs_without_predictions"][label] = len(set(pairs) - set(fields))
+        try:
+            scores.append(replace(dense_scores(pairs, fields), method=label))
+        except ValueError as err:
+            raise EvaluationError(f"{path}: {err}") from None
+    return scores, info
 
 
 def format_table(scores: list[MatchScore], info: dict) -> str:
     lines = [f"CVFM matching on the satellite image (1 px = {info['gsd']} m), {info['pairs']} pairs",
-             f"{'N_mch':>6} {'<=5px':>7} {'<=10px':>7} {'<=15px':>7} {'Valid':>6}"]
+             f"{'method':<16} {'N_mch':>6} {'<=5px':>7} {'<=10px':>7} {'<=15px':>7} {'Valid':>6} {'recall15':>8}"]
     for s in scores:
         n = "dense" if s.n_matches < 0 else str(s.n_matches)
-        lines.append(f"{n:>6} {s.pct_5px:6.1f}% {s.pct_10px:6.1f}% {s.pct_15px:6.1f}% {s.valid:6.3f}")
-    if info.get("pairs_without_predictions"):
-        lines.append(f"{info['pairs_without_predictions']} pairs have no predictions (counted as incorrect)")
-    if info.get("unknown_keys"):
-        lines.append(f"{len(info['unknown_keys'])} predicted keys are not CVFM pairs (ignored)")
+        recall = "" if s.recall_15px is None else f"{s.recall_15px:7.1f}%"
+        lines.append(f"{s.method:<16} {n:>6} {s.pct_5px:6.1f}% {s.pct_10px:6.1f}% {s.pct_15px:6.1f}% "
+                     f"{s.valid:6.3f} {recall:>8}")
+    if any(s.n_matches < 0 for s in scores):
+        lines.append("dense: percentages are a precision over the predicted correspondences; recall15 is over "
+                     "the valid ground-truth pixels")
+    for label, missing in info["pairs_without_predictions"].items():
+        if missing:
+            lines.append(f"{label}: {missing} pairs have no predictions (counted as incorrect)")
+    for label, unknown in info["unknown_keys"].items():
+        if unknown:
+            lines.append(f"{label}: {len(unknown)} predicted keys are not CVFM pairs (ignored)")
     return "\n".join(lines)
 
 
 def write_csv(path: str, scores: list[MatchScore]) -> None:
+    fields = ["method", "n_matches", "pct_5px", "pct_10px", "pct_15px", "valid", "recall_15px", "predictions"]
     with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["n_matches", "pct_5px", "pct_10px", "pct_15px", "valid"])
+        writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         for s in scores:
-            writer.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in s.row().items()})
+            writer.writerow({k: ("" if v is None else round(v, 4) if isinstance(v, float) else v)
+                             for k, v in s.row().items()})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -146,6 +147,33 @@ def run_evaluate(manifest_url: str, split: str, checkpoint: str, orientation: st
         name = f"{split.replace('/', '_')}_{orientation}{'_ransac' if ransac else ''}"
         pq.write_table(pa.Table.from_pylist(records), Path(out_dir) / f"{name}.parquet")
     return summary, records
+
+
+RESULT_COLUMNS = ("split", "orientation", "ransac", "solver", "roll", "n", "loc_mean_m", "loc_median_m",
+                  "ori_mean_deg", "ori_median_deg")
+
+
+def evaluate_protocols(manifest_url: str, splits: tuple[str, ...], checkpoint: str, orientations: tuple[str, ...],
+                       ransac: bool, cfg: dict, out_dir: str | None, approximate_roll: bool = False) -> list[dict]:
+    """One summary row per (split, orientation, RANSAC off / on); the first protocol's samples drawn
+    into ``out_dir/samples.png``."""
+    rows = []
+    for split in splits:
+        for orientation in orientations:
+            for use_ransac in ((False, True) if ransac else (False,)):
+                summary, records = run_evaluate(manifest_url, split, checkpoint, orientation, use_ransac, cfg,
+                                                out_dir, approximate_roll)
+                rows.append(summary)
+                if out_dir and len(rows) == 1:
+                    plot_samples(records, manifest_url, f"{out_dir}/samples.png")
+    return rows
+
+
+def write_results_csv(path: str, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=RESULT_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def format_results(rows: list[dict]) -> str:

@@ -6,10 +6,11 @@ import torch
 
 from viewbridge import geometry
 from viewbridge.losses import cell_index, height_loss, matching_loss, vce_loss
+from viewbridge.matches import pixel_pairs, top_matches
 from viewbridge.model.bev import SurfaceModel, voxel_references
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.deformable import sample_points
-from viewbridge.model.viewbridge import ViewBridge, pixel_matches, predicted_camera
+from viewbridge.model.viewbridge import ViewBridge, predicted_camera
 
 TINY = ModelConfig(bev_n=9, layers=1, d_model=16, heads=2, points=2, desc_dim=16, refiner_channels=2,
                    refiner_hidden=16, matches=64, feature_dim=8)
@@ -131,7 +132,9 @@ def test_model_runs_and_pose_convention_matches_labels():
     np.testing.assert_allclose(cam[0].numpy(), [5.0, 2.0], atol=1e-5)
     assert float(yaw) == pytest.approx(-70.0, abs=1e-4)
     meta = {"pano_width": 512, "pano_height": 256, "sat_size": 256, "gsd": 0.3}
-    gxy, sxy, score = pixel_matches(out, TINY, meta, 0, 10)
+    ground, sat_cell, score = top_matches(out["probs"][0].detach().numpy(), 10)
+    gxy, sxy = pixel_pairs(ground, sat_cell, out["grd_height"][0].detach().numpy(), TINY.bev_n, TINY.extent_m,
+                           (meta["pano_width"], meta["pano_height"]), meta["sat_size"], meta["gsd"])
     assert gxy.shape == (10, 2) and sxy.shape == (10, 2) and np.all(np.diff(score) <= 0)
     assert np.all((gxy[:, 0] >= 0) & (gxy[:, 0] < 512)) and np.all((sxy >= 0) & (sxy <= 256))
 

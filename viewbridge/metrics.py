@@ -7,6 +7,11 @@ truth of that ground point. The ground truth of a ground point is the field valu
 pixel that contains it. Percentages and Valid are over N matches per pair: a pair with fewer than
 N predicted matches (or none) has the missing ones counted as incorrect and not valid. Valid is
 the share of matches whose ground point lies in the valid area.
+
+Dense maps (supplementary, "Dense Cross-View Matching"): the percentages are a precision, the share
+of *predicted* correspondences within the threshold (a prediction outside the valid area is not
+correct), as for sparse matches; Valid is the share of predictions in the valid area; the recall
+over valid ground-truth pixels is an extra column.
 """
 
 from __future__ import annotations
@@ -14,6 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from viewbridge.errors import UserError
 
 THRESHOLDS_PX = (5, 10, 15)
 
@@ -26,10 +33,14 @@ class MatchScore:
     pct_15px: float
     valid: float
     pairs: int
+    method: str = ""
+    recall_15px: float | None = None  # dense maps only
+    predictions: int | None = None  # dense maps only: predicted correspondences
 
     def row(self) -> dict:
-        return {"n_matches": self.n_matches, "pct_5px": self.pct_5px, "pct_10px": self.pct_10px,
-                "pct_15px": self.pct_15px, "valid": self.valid}
+        return {"method": self.method, "n_matches": self.n_matches, "pct_5px": self.pct_5px,
+                "pct_10px": self.pct_10px, "pct_15px": self.pct_15px, "valid": self.valid,
+                "recall_15px": self.recall_15px, "predictions": self.predictions}
 
 
 def ground_truth_at(grd_xy: np.ndarray, field_xy: np.ndarray, valid: np.ndarray,
@@ -71,11 +82,8 @@ def cvfm_scores(pairs: dict, predictions: dict, n_matches: int) -> MatchScore:
 
 
 def dense_scores(pairs: dict, fields: dict) -> MatchScore:
-    """Dense mode: a predicted satellite point for every depth pixel (NaN where none).
-
-    Percentages are over the valid ground-truth pixels of all pairs; Valid is the share of predicted
-    pixels that lie in the valid area.
-    """
+    """Dense mode: a predicted satellite point per depth pixel (NaN where none), as a precision over
+    the predicted correspondences, Valid, and the recall at 15 px over valid ground-truth pixels."""
     correct = {t: 0 for t in THRESHOLDS_PX}
     gt_valid = predicted = predicted_valid = 0
     for key, (field_xy, valid, _) in pairs.items():
@@ -83,11 +91,15 @@ def dense_scores(pairs: dict, fields: dict) -> MatchScore:
         gt_valid += int(valid.sum())
         if pred is None:
             continue
+        if pred.shape != field_xy.shape:
+            raise UserError(f"dense prediction of {key}: shape {pred.shape}, the pair's depth grid is "
+                             f"{field_xy.shape}")
         has = np.isfinite(pred).all(-1)
         predicted += int(has.sum())
         predicted_valid += int((has & valid).sum())
         err = np.linalg.norm(np.where(has[..., None], pred, np.inf) - field_xy, axis=-1)
         for t in THRESHOLDS_PX:
             correct[t] += int((valid & has & (err <= t)).sum())
-    pct = {t: 100.0 * correct[t] / max(gt_valid, 1) for t in THRESHOLDS_PX}
-    return MatchScore(-1, pct[5], pct[10], pct[15], predicted_valid / max(predicted, 1), len(pairs))
+    pct = {t: 100.0 * correct[t] / max(predicted, 1) for t in THRESHOLDS_PX}
+    return MatchScore(-1, pct[5], pct[10], pct[15], predicted_valid / max(predicted, 1), len(pairs),
+                      recall_15px=100.0 * correct[15] / max(gt_valid, 1), predictions=predicted)

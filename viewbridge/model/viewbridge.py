@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -62,24 +61,3 @@ def predicted_camera(r: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, to
     yaw = torch.rad2deg(torch.atan2(r[:, 1, 0], r[:, 0, 0]))
     return cam, yaw
 
-
-def pixel_matches(out: dict, cfg: ModelConfig, meta: dict, index: int, n: int):
-    """Top-n BEV matches of one sample as (grd_xy, sat_xy, score) in stored image pixels.
-
-    The ground cell's point is lifted to its predicted surface height and projected into the
-    stored panorama; the satellite cell maps through the crop's GSD.
-    """
-    probs = out["probs"][index].detach()
-    n2 = probs.shape[0]
-    top = probs.reshape(-1).topk(n)
-    gi, si = (top.indices // n2).cpu().numpy(), (top.indices % n2).cpu().numpy()
-    grid = geometry.bev_grid(cfg.bev_n, cfg.extent_m).reshape(-1, 2)
-    height = out["grd_height"][index].detach().cpu().numpy()
-    east, north, up = grid[gi, 0], grid[gi, 1], height[gi]
-    az = np.degrees(np.arctan2(east, north))
-    el = np.degrees(np.arctan2(up, np.hypot(east, north)))
-    # azimuth in the camera frame is relative to the panorama's own centre column
-    gx, gy = geometry.angles_to_pano_pixel(az, el, meta["pano_width"], meta["pano_height"])
-    size = meta["sat_size"]
-    sx, sy = geometry.enu_to_sat_pixel(grid[si, 0], grid[si, 1], size / 2, size / 2, meta["gsd"])
-    return np.stack([gx, gy], 1), np.stack([sx, sy], 1), top.values.cpu().numpy()

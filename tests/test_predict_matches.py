@@ -1,0 +1,239 @@
+"""CVFM predictions from a trained model: sparse top-N matches, dense maps, their scores and errors."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from pipeline.config import load_config
+from pipeline.depth import PRESETS, decode_depth
+from pipeline.evaluate_matches import load_fields
+from pipeline.predict_matches import PredictionError, PredictOptions, predict
+from pipeline.sources import read_source
+from pipeline.stream import pose_labels
+from pipeline.synth.dressd_layout import write_dressd_world
+from pipeline.training import run_train, train_config
+from tests.conftest import run_source
+from viewbridge import dense_matching, geometry, matches
+from viewbridge.metrics import cvfm_scores, dense_scores
+from viewbridge.model.config import ModelConfig
+from viewbridge.model.viewbridge import ViewBridge
+
+PIPELINE = str(Path(sys.executable).parent / "pipeline")
+QUICK = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "quick.yaml")
+SMALL = ("shard_size=16", "pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3",
+         "dinov2.pano_input=[252,504]", "dinov2.sat_input=[252,252]", "dinov2.batch_size=8")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("cvfm_world")
+    write_dressd_world(root, panoramas=160, seed=0, workers=2)
+    return root
+
+
+@pytest.fixture(scope="module")
+def featured_cvfm(world, tiny_models, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cvfm_feat")
+    run_source("cvfm", world, out, *SMALL, f"dinov2.weights={tiny_models['dinov2']}",
+               stages=("images", "dinov2"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(featured_cvfm, tmp_path_factory) -> dict[str, Path]:
+    """A briefly trained model and the same seed untrained (lr 0: one step leaves the weights as drawn)."""
+    torch.set_num_threads(2)
+    manifest = str(featured_cvfm / "manifest.json")
+    out = {}
+    for name, extra in (("trained", ("train.max_steps=800",)), ("untrained", ("train.max_steps=1", "train.lr=0")),
+                        ("fg2", ("train.max_steps=20", "model.surface=max"))):
+        folder = tmp_path_factory.mktemp(name)
+        run_train(manifest, "same_area/train", train_config(QUICK, extra), folder, log=lambda *_: None)
+        out[name] = folder / "last.pt"
+    return out
+
+
+def _held_out(featured_cvfm: Path) -> list[str]:
+    index = pq.read_table(featured_cvfm / "index.parquet").to_pylist()
+    return sorted(r["key"] for r in index if r["same_area"] != "train")
+
+
+def test_trained_model_matches_better_than_untrained_on_held_out_pairs(featured_cvfm, runs):
+    manifest = str(featured_cvfm / "manifest.json")
+    keys = _held_out(featured_cvfm)
+    pairs, _ = load_fields(manifest)
+    held = {k: pairs[k] for k in keys}
+    scores = {}
+    for name in ("trained", "untrained"):
+        rows, _, summary = predict(manifest, str(runs[name]), PredictOptions(keys=tuple(keys)), progress=False)
+        assert summary["pairs"] == len(keys) >= 60 and len(rows) == 30 * len(keys)
+        by_key = {}
+        for r in rows:
+            by_key.setdefault(r["key"], []).append(r)
+        for key, rs in by_key.items():
+            assert [r["rank"] for r in rs] == list(range(30))
+            scores_ = [r["score"] for r in rs]
+            assert scores_ == sorted(scores_, reverse=True)
+            meta = pairs[key]
+            w, h = meta[2]
+            grd = np.array([[r["grd_x"], r["grd_y"]] for r in rs])
+            sat = np.array([[r["sat_x"], r["sat_y"]] for r in rs])
+            assert (grd[:, 0] >= 0).all() and (grd[:, 0] < w).all() and (grd[:, 1] >= 0).all() and (grd[:, 1] < h).all()
+            assert (sat >= 0).all() and (sat <= 256).all()
+        predictions = {k: (np.array([[r["grd_x"], r["grd_y"]] for r in rs]),
+                           np.array([[r["sat_x"], r["sat_y"]] for r in rs])) for k, rs in by_key.items()}
+        scores[name] = cvfm_scores(held, predictions, 30)
+    # measured: 3.8 % against 0.3 % (240 pairs, 1200 steps); the margin is several times the noise
+    assert scores["trained"].pct_15px > 3 * max(scores["untrained"].pct_15px, 0.3), scores
+
+
+def test_cli_predicts_evaluates_both_methods_and_draws(featured_cvfm, runs, tmp_path):
+    manifest = str(featured_cvfm / "manifest.json")
+    for name in ("trained", "fg2"):
+        run = subprocess.run([PIPELINE, "predict-matches", "--cvfm", manifest, "--checkpoint", str(runs[name]),
+                              "--n-matches", "30", "--out", str(tmp_path / f"{name}.parquet"), "--no-progress"],
+                             capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr
+    table = pq.read_table(tmp_path / "trained.parquet")
+    assert table.column_names == ["key", "rank", "grd_x", "grd_y", "sat_x", "sat_y", "score"]
+    assert table.num_rows == 30 * 160
+    run = subprocess.run([PIPELINE, "evaluate-matches", "--cvfm", manifest, "--matches",
+                          f"ViewBridge={tmp_path / 'trained.parquet'}", "--matches", f"FG2={tmp_path / 'fg2.parquet'}",
+                          "--out-csv", str(tmp_path / "t3.csv")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rows = list(csv.DictReader(open(tmp_path / "t3.csv")))
+    assert [r["method"] for r in rows] == ["ViewBridge", "FG2"] and "FG2" in run.stdout
+    key = table["key"][0].as_py()
+    run = subprocess.run([PIPELINE, "inspect", manifest, "--key", key, "--matches", str(tmp_path / "trained.parquet"),
+                          "--out", str(tmp_path / "k.png")], capture_output=True, text=True)
+    assert run.returncode == 0 and (tmp_path / "k.png").stat().st_size > 0, run.stderr
+
+
+def test_fg2_variant_switches_off_the_surface_model_and_the_refiner(featured_cvfm, tmp_path):
+    run = subprocess.run([PIPELINE, "train", "--manifest", str(featured_cvfm / "manifest.json"), "--config", QUICK,
+                          "--variant", "fg2", "--set", "train.max_steps=2", "--out", str(tmp_path)],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    cfg = torch.load(tmp_path / "last.pt", weights_only=False)["model_config"]
+    assert (cfg["surface"], cfg["refiner"]) == ("max", False)
+
+
+def _true_depth(world: Path) -> dict[str, np.ndarray]:
+    config = load_config("cvfm", overrides=SMALL)
+    source = read_source("cvfm", str(world), config)
+    return {s.key: decode_depth(Path(s.extra["depth"]).read_bytes(), s.extra["depth"], PRESETS["dressd"],
+                                tuple(config["source_sizes"]["depth"])) for s in source.samples}
+
+
+def test_dense_maps_from_true_depth_and_true_pose_land_within_5px(world, tmp_path):
+    """Depth in Depth Anything's convention (disparity at an unknown scale), the scale fitted from
+    30 correspondences, every pixel projected with the true pose: the benchmark's own geometry."""
+    out = tmp_path / "cvfm"
+    run_source("cvfm", world, out, "shard_size=16", "pano.height=256", "pano.width=512", accept=None)
+    pairs, _ = load_fields(str(out / "manifest.json"))
+    index = {r["key"]: r for r in pq.read_table(out / "index.parquet").to_pylist()}
+    fields, within, total = {}, 0, 0
+    for key, depth in _true_depth(world).items():
+        if key not in pairs:
+            continue
+        field, valid, pano_wh = pairs[key]
+        meta = index[key]
+        labels = pose_labels([meta], [meta["yaw"]])
+        r, t = labels["R"][0].double().numpy(), labels["t"][0].double().numpy()
+        disparity = 7.0 / depth  # larger is nearer, at an arbitrary scale
+        rel = dense_matching.relative_depth(disparity, "disparity")
+        ii, jj = np.nonzero(valid)
+        pick = np.linspace(0, len(ii) - 1, 30).astype(int)
+        gx = (jj[pick] + 0.5) * pano_wh[0] / valid.shape[1]
+        gy = (ii[pick] + 0.5) * pano_wh[1] / valid.shape[0]
+        points = geometry.pano_points(gx, gy, depth[ii[pick], jj[pick]], *pano_wh)
+        scale = dense_matching.fit_scale(points, np.stack([gx, gy], 1), rel, pano_wh)
+        assert scale == pytest.approx(7.0, rel=1e-6)  # metres per unit of 1 / disparity
+        fields[key] = dense_matching.dense_field(rel, scale, r, t, pano_wh, meta["sat_size"], meta["gsd"])
+        err = np.linalg.norm(fields[key] - field, axis=-1)[valid]
+        predicted = np.isfinite(err)  # valid pixels beyond 35 m in 3-D (tall walls near by) are dropped
+        assert np.mean(err[predicted] <= 5) >= 0.999, key
+        within += int((err <= 5).sum())
+        total += int(valid.sum())
+    assert len(fields) == len(pairs) >= 100
+    assert within / total >= 0.99
+    score = dense_scores(pairs, fields)
+    assert score.recall_15px >= 99.0 and score.valid > 0.5  # predictions 30-35 m away are outside the valid area
+    assert score.pct_15px == pytest.approx(100 * score.valid, abs=1.0)  # precision: every valid prediction is correct
+
+
+def test_dense_cli_with_ground_depth_writes_a_field_per_pair(featured_cvfm, world, runs, tmp_path):
+    depth = {k: (7.0 / d).astype(np.float32) for k, d in _true_depth(world).items()}
+    np.savez(tmp_path / "ground_depth.npz", **depth)
+    manifest = str(featured_cvfm / "manifest.json")
+    run = subprocess.run([PIPELINE, "predict-matches", "--cvfm", manifest, "--checkpoint", str(runs["trained"]),
+                          "--dense", "--ground-depth", str(tmp_path / "ground_depth.npz"), "--out",
+                          str(tmp_path / "dense.npz"), "--no-progress"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    pairs, _ = load_fields(manifest)
+    predicted = 0
+    with np.load(tmp_path / "dense.npz") as z:
+        assert sorted(z.files) == sorted(pairs)
+        for key in z.files:
+            assert z[key].shape == pairs[key][0].shape and z[key].dtype == np.float32
+            finite = z[key][np.isfinite(z[key]).all(-1)]  # none where the fitted scale puts all beyond 35 m
+            assert (finite >= 0).all() and (finite < 256).all()
+            predicted += len(finite)
+    assert predicted > 0
+    run = subprocess.run([PIPELINE, "evaluate-matches", "--cvfm", manifest, "--dense", str(tmp_path / "dense.npz"),
+                          "--out-csv", str(tmp_path / "d.csv")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    row = next(csv.DictReader(open(tmp_path / "d.csv")))
+    assert row["n_matches"] == "-1" and float(row["recall_15px"]) >= 0 and int(row["predictions"]) > 0
+
+
+def test_bad_prediction_inputs_fail_before_any_work(featured_cvfm, world, runs, tiny_models, tmp_path):
+    manifest = str(featured_cvfm / "manifest.json")
+    with pytest.raises(PredictionError, match="no CVFM pair Nowhere_x"):
+        predict(manifest, str(runs["trained"]), PredictOptions(keys=("Nowhere_x",)), progress=False)
+    narrow = ViewBridge(ModelConfig(bev_n=9, layers=1, d_model=16, heads=2, points=2, desc_dim=16, feature_dim=12,
+                                    refiner_channels=2, refiner_hidden=32, matches=64))
+    from dataclasses import asdict
+    torch.save({"model": narrow.state_dict(), "model_config": asdict(narrow.cfg)}, tmp_path / "narrow.pt")
+    with pytest.raises(PredictionError, match="12-channel features but the features here have"):
+        predict(manifest, str(tmp_path / "narrow.pt"), PredictOptions(), progress=False)
+    plain = tmp_path / "plain"
+    run_source("cvfm", world, plain, *SMALL, accept=set(_held_out(featured_cvfm)[:3]))
+    with pytest.raises(PredictionError, match="no cached DINOv2 features.*--stages images,dinov2"):
+        predict(str(plain / "manifest.json"), str(runs["trained"]), PredictOptions(), progress=False)
+    with pytest.raises(PredictionError, match="exactly one depth source"):
+        predict(manifest, str(runs["trained"]), PredictOptions(dense=True), progress=False)
+    run = subprocess.run([PIPELINE, "predict-matches", "--cvfm", manifest, "--checkpoint", str(runs["trained"]),
+                          "--key", "Nowhere_x", "--out", str(tmp_path / "p.parquet")], capture_output=True, text=True)
+    assert run.returncode == 1 and "no CVFM pair Nowhere_x" in run.stderr and "Traceback" not in run.stderr
+    assert not (tmp_path / "p.parquet").exists()
+
+
+def test_top_matches_are_ranked_with_ties_in_index_order():
+    probs = np.zeros((4, 4))
+    probs[2, 1] = probs[0, 3] = probs[1, 0] = 0.5  # three equal best
+    probs[2, 2] = 0.4
+    g, s, v = matches.top_matches(probs, 4)
+    assert list(zip(g, s, strict=True)) == [(0, 3), (1, 0), (2, 1), (2, 2)] and list(v) == [0.5, 0.5, 0.5, 0.4]
+    g, s, v = matches.top_matches(probs, 4, "unique-ground")
+    assert list(g) == [0, 1, 2, 3] and list(s) == [3, 0, 1, 0] and len(set(g)) == 4
+
+
+def test_a_lifted_ground_cell_projects_onto_its_own_ray():
+    """The ground pixel of a match sees the cell's centre at its predicted height, in the camera frame."""
+    bev_n, extent = 9, 40.0
+    heights = np.linspace(-3, 2, bev_n * bev_n)
+    ground = np.arange(bev_n * bev_n)
+    grd, sat = matches.pixel_pairs(ground, ground, heights, bev_n, extent, (512, 256), 200, 0.25)
+    points = matches.lifted_ground_points(ground, heights, bev_n, extent)
+    far = np.linalg.norm(points[:, :2], axis=1) > 1
+    rays = geometry.pano_pixel_to_ray(grd[far, 0], grd[far, 1], 512, 256)
+    np.testing.assert_allclose(rays * np.linalg.norm(points[far], axis=1)[:, None], points[far], atol=1e-9)
+    east, north = geometry.sat_pixel_to_enu(sat[:, 0], sat[:, 1], 100, 100, 0.25)
+    np.testing.assert_allclose(np.stack([east, north], 1), points[:, :2], atol=1e-9)
