@@ -80,8 +80,12 @@ def with_retries(fn, what: str, attempts: int = 4, base_delay: float = 0.2):
 def read_url(url: str, max_bytes: int | None = None) -> bytes:
     """The bytes at ``url``; with ``max_bytes`` at most that many plus one are read, so a body
     that never ends (an endless device, a lying server) costs bounded memory."""
+    # HTTP bodies are streamed (block_size=0): a ranged read fails on servers without Range support
+    # (python -m http.server), and one stream beats many 4 MB range requests for a shard
+    options = {"block_size": 0} if url.startswith(("http://", "https://")) else {}
+
     def once() -> bytes:
-        with fsspec.open(url, "rb") as f:
+        with fsspec.open(url, "rb", **options) as f:
             if max_bytes is None:
                 return f.read()
             chunks, size = [], 0

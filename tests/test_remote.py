@@ -36,6 +36,23 @@ def http_url(dataset):
     server.shutdown()
 
 
+def test_large_files_over_a_server_without_range_requests(tmp_path):
+    """python -m http.server ignores Range: shards larger than fsspec's 5 MB block still arrive whole,
+    and a capped read stops after the cap."""
+    from pipeline.remote import read_url
+
+    data = bytes(range(256)) * (12 << 12)  # 12 MiB
+    (tmp_path / "big.tar").write_bytes(data)
+    server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_Quiet, directory=str(tmp_path)))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/big.tar"
+        assert read_url(url, max_bytes=len(data)) == data
+        assert read_url(url, max_bytes=1000) == data[:1001]
+    finally:
+        server.shutdown()
+
+
 def _keys(loader):
     return Counter(k for b in loader for k in b["key"])
 
