@@ -23,7 +23,7 @@ import torch
 from transformers import Dinov2Config, Dinov2Model
 
 from pipeline import models
-from pipeline.model_stages import npy_bytes
+from pipeline.model_stages.task import npy_bytes
 from pipeline.stages import features
 from pipeline.synth.vigor_layout import write_vigor_world
 

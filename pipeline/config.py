@@ -69,7 +69,6 @@ def set_key(config: dict, dotted: str, value) -> None:
     node[last] = value
 
 
-MODEL_STAGES = ("dinov2", "height")
 RUNTIME_KEYS = ("max_error_rate", "models")
 
 
@@ -79,8 +78,10 @@ def _sha(obj) -> str:
 
 def config_hash(config: dict) -> str:
     """sha256 of what changes the images stage's bytes (model stages and run-time keys excluded)."""
+    from pipeline.model_stages import STAGES
+
     relevant = copy.deepcopy(config)
-    for key in MODEL_STAGES + RUNTIME_KEYS:
+    for key in (*STAGES, *RUNTIME_KEYS):
         relevant.pop(key, None)
     return _sha(relevant)
 

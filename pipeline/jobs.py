@@ -23,13 +23,13 @@ from tqdm import tqdm
 from pipeline import manifest as manifest_mod
 from pipeline import models
 from pipeline.atomic import atomic_write
-from pipeline.config import MODEL_STAGES, config_hash, stage_hash
-from pipeline.model_stages import build_model_shard
+from pipeline.config import config_hash, stage_hash
+from pipeline.model_stages import STAGES, model_stage
+from pipeline.model_stages.task import build_model_shard
 from pipeline.output_guard import check_not_foreign, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.sample_builder import BUILDERS, quarantine_from, sample_json
 from pipeline.shards import read_json_object, write_json_atomic, write_tar
-from viewbridge.errors import UserError
 
 IMAGES = "images"
 
@@ -207,13 +207,11 @@ def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, str]:
     for stage in stages:
         if stage == IMAGES:
             continue
-        if stage not in MODEL_STAGES:
-            raise UserError(f"unknown stage {stage!r}; known: images, {', '.join(MODEL_STAGES)}")
+        spec = model_stage(stage)
         weights = config[stage]["weights"]
         if not weights:
-            flag = {"dinov2": "--dinov2", "height": "--depth-model"}[stage]
-            raise models.ModelError(f"stage {stage} needs a weights folder ({flag} PATH)")
-        (models.check_dinov2 if stage == "dinov2" else models.check_depth_anything)(weights)
+            raise models.ModelError(f"stage {stage} needs a weights folder ({spec.weights_flag} PATH)")
+        spec.check_weights(weights)
         hashes[stage] = stage_hash(config, stage, models.weights_sha256(weights))
     return hashes
 
@@ -295,7 +293,7 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
             finished = time.perf_counter()  # before the cluster shuts down
     seconds = finished - ready
     remove_temp_files(out)
-    for stage in MODEL_STAGES:  # stages computed by earlier runs stay part of the dataset
+    for stage in STAGES:  # stages computed by earlier runs stay part of the dataset
         if stage not in model_markers and (found := _stage_markers(out, stage, plans, chash)):
             model_markers[stage] = found
     ordered = [markers[p.name] for p in plans]

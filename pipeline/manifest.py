@@ -53,49 +53,14 @@ VIGOR_PANORAMAS = 105_214
 
 
 def stage_fields(config: dict, stage: str, markers: list[dict]) -> dict:
-    """`fields` entries of a model stage, with what made them and their measured fidelity."""
-    from pipeline.models import check_dinov2, weights_sha256
+    """`fields` entries of a model stage (its own description), with what made them."""
+    from pipeline.model_stages import model_stage
+    from pipeline.models import weights_sha256
 
     cfg = config[stage]
-    common = {"stage": stage, "model": cfg["weights"],
-              "weights_sha256": weights_sha256(cfg["weights"]),
+    common = {"stage": stage, "model": cfg["weights"], "weights_sha256": weights_sha256(cfg["weights"]),
               "config_hash": markers[0]["config_hash"] if markers else None}
-    if stage == "dinov2":
-        tokens = sum(m["stats"].get("tokens", 0) for m in markers)
-        cos_sum = sum(m["stats"].get("cos_sum", 0) for m in markers)
-        fidelity = {"mean_cosine_to_fp32": cos_sum / max(tokens, 1),
-                    "min_cosine_to_fp32": min((m["stats"].get("cos_min", 1.0) for m in markers),
-                                              default=1.0)}
-        channels = int(check_dinov2(cfg["weights"])["hidden_size"])
-        out = {}
-        for member, view, size in (("grd_dino", "panorama", cfg["pano_input"]),
-                                   ("sat_dino", "satellite crop", cfg["sat_input"])):
-            h, w = size[0] // 14, size[1] // 14
-            out[f"{member}.npy"] = {**common, "meaning": "DINOv2 last-layer normalised patch tokens "
-                                    f"of the stored {view} (CLS and register tokens dropped)",
-                                    "dtype": cfg["dtype"], "shape": [h, w, "C"], "channels": channels,
-                                    "input_size": list(size),
-                                    "normalize": cfg["normalize"], "fidelity": fidelity,
-                                    "frame": "token (i, j) covers input rows [14 i, 14 i + 14) "
-                                             "and columns [14 j, 14 j + 14)"}
-            if cfg["dtype"] == "int8":
-                out[f"{member}.scale.npy"] = {**common, "meaning": f"per-token scale of {member}.npy: "
-                                              "float = int8 * scale", "dtype": "float16", "shape": [h, w, 1]}
-        return out
-    return {
-        "height.npy": {**common, "meaning": "pseudo-height (m, ground-view camera frame) from Depth Anything "
-                       "inverse depth on the satellite crop: minimum -> anchor_m, linear above "
-                       f"({cfg['scale_rule']})", "dtype": "float16", "shape": [cfg["size"], cfg["size"]],
-                       "anchor_m": cfg["anchor_m"], "scale_rule": cfg["scale_rule"], "top_m": cfg["top_m"],
-                       "metres_per_unit": cfg["metres_per_unit"],
-                       "frame": "the satellite crop's extent and centre at `size` px "
-                                "(gsd * sat_size / size m/px)"},
-        "height_layer.npy": {**common, "meaning": "index of the nearest BEV height layer at each BEV cell "
-                             f"({cfg['layers']} layers over [{cfg['z_min']}, {cfg['z_max']}] m; "
-                             f"{cfg['bev_n']} x {cfg['bev_n']} cells over {cfg['bev_extent_m']} m about the "
-                             "crop centre, row 0 north)", "dtype": "uint8",
-                             "shape": [cfg["bev_n"], cfg["bev_n"]]},
-    }
+    return model_stage(stage).describe(cfg, common, markers)
 
 
 def bytes_per_sample(markers: list[dict], stage_markers: dict[str, list[dict]], written: int) -> dict:

@@ -8,56 +8,19 @@ their time from one forward pass at the configured input size when weights are g
 
 from __future__ import annotations
 
-import json
 import time
 from collections import Counter
-from pathlib import Path
 
 from pipeline.jobs import plan_shards
+from pipeline.model_stages import model_stage
 from pipeline.records import SPLIT_NAMES, BadInput
 from pipeline.sample_builder import BUILDERS, sample_json
-
-TAR_HEADER = 512  # bytes of one tar member header; each member is padded to a multiple of 512
-
-
-def tar_bytes(member_sizes: list[int]) -> int:
-    """Bytes a tar of members of these sizes takes (headers and padding, no end blocks)."""
-    return sum(TAR_HEADER + -(-n // 512) * 512 for n in member_sizes)
+from pipeline.shards import tar_bytes
 
 
 def shard_file_bytes(members: float) -> int:
     """A tar file's size for this many member bytes: two end blocks, padded to 10240-byte records."""
     return int(-(-(members + 1024) // 10240) * 10240)
-
-
-def npy_bytes(shape: tuple[int, ...], itemsize: int) -> int:
-    """Bytes of a .npy file of this shape (the format's 128-byte header for small shapes)."""
-    n = itemsize
-    for d in shape:
-        n *= d
-    return 128 + n
-
-
-def _hidden_size(weights: str | None) -> tuple[int, str]:
-    if weights and (Path(weights) / "config.json").is_file():
-        return int(json.loads((Path(weights) / "config.json").read_text())["hidden_size"]), weights
-    return 1024, "assumed ViT-L/14 (no weights folder given)"
-
-
-def model_stage_bytes(config: dict, stage: str) -> tuple[int, str]:
-    """Bytes per sample of a model stage's tar members, and where the width came from."""
-    cfg = config[stage]
-    if stage == "dinov2":
-        channels, source = _hidden_size(cfg.get("weights"))
-        itemsize = 1 if cfg["dtype"] == "int8" else 2
-        sizes = []
-        for h, w in (cfg["pano_input"], cfg["sat_input"]):
-            sizes.append(npy_bytes((h // 14, w // 14, channels), itemsize))
-            if cfg["dtype"] == "int8":
-                sizes.append(npy_bytes((h // 14, w // 14, 1), 2))
-        return tar_bytes(sizes), f"{channels} channels ({source})"
-    sizes = [npy_bytes((cfg["size"], cfg["size"]), 2), npy_bytes((cfg["bev_n"], cfg["bev_n"]), 1)]
-    return tar_bytes(sizes), f"{cfg['size']} px height map"
 
 
 def measure_images(samples, config: dict, count: int) -> dict:
@@ -78,29 +41,6 @@ def measure_images(samples, config: dict, count: int) -> dict:
     return {"measured": len(seconds), "failed": dict(failed),
             "seconds": sum(seconds) / len(seconds) if seconds else None,
             "bytes": sum(sizes) / len(sizes) if sizes else None}
-
-
-def model_seconds(config: dict, stage: str) -> float | None:
-    """Seconds of one forward pass per sample at the configured input size (None without weights)."""
-    import torch
-
-    from pipeline import models
-    from pipeline.stages.height import model_input_size
-
-    cfg = config[stage]
-    if not cfg.get("weights"):
-        return None
-    if stage == "dinov2":
-        model = models.load_dinov2(cfg["weights"], "cpu", "float32")
-        inputs = [tuple(cfg["pano_input"]), tuple(cfg["sat_input"])]
-    else:
-        model = models.load_depth_anything(cfg["weights"], "cpu", "float32")
-        inputs = [model_input_size((config["sat"]["size"],) * 2)]
-    start = time.perf_counter()
-    with torch.inference_mode():
-        for h, w in inputs:
-            model(pixel_values=torch.rand(1, 3, h, w))
-    return time.perf_counter() - start
 
 
 def preflight(source_index, config: dict, stages: tuple[str, ...], workers: int, measure: int = 8) -> dict:
@@ -125,9 +65,10 @@ def preflight(source_index, config: dict, stages: tuple[str, ...], workers: int,
     for stage in stages:
         if stage == "images":
             continue
-        nbytes, what = model_stage_bytes(config, stage)
-        plan["stages"][stage] = {"bytes_per_sample": nbytes, "width": what,
-                                 "seconds_per_sample": model_seconds(config, stage)}
+        spec = model_stage(stage)
+        nbytes, what = spec.stored_bytes(config)
+        seconds = spec.time_forward(config) if config[stage].get("weights") else None
+        plan["stages"][stage] = {"bytes_per_sample": nbytes, "width": what, "seconds_per_sample": seconds}
     written = len(samples)
     plan["bytes_total"] = sum(shard_file_bytes(n * (s["bytes_per_sample"] or 0)) for s in plan["stages"].values()
                               for n in shard_sizes)

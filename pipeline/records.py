@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import hashlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 PROTOCOLS = ("same_area", "cross_area")
 ROLES = ("train", "val", "test")
@@ -37,13 +37,10 @@ class Sample:
         parts = [self.city] + [f"{p}_{self.roles.get(p) or 'none'}" for p in PROTOCOLS]
         return "-".join(parts).replace("same_area", "sa").replace("cross_area", "ca")
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 @dataclass
 class QuarantineRow:
-    """An input sample that was not written, and why (DATA_CONTRACT.md)."""
+    """An input sample that was not written, and why (docs/data-format.md)."""
 
     key: str
     source: str

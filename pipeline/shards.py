@@ -13,11 +13,23 @@ import tarfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from webdataset.tariterators import group_by_keys, tar_file_expander
-
 from pipeline.atomic import atomic_write, write_bytes_atomic
 
 TAR_MTIME = 0
+TAR_HEADER = 512  # bytes of one tar member header; each member is padded to a multiple of 512
+
+
+def tar_bytes(member_sizes: list[int]) -> int:
+    """Bytes the members of these sizes take in a tar (headers and padding, no end blocks)."""
+    return sum(TAR_HEADER + -(-n // 512) * 512 for n in member_sizes)
+
+
+def npy_file_bytes(shape: tuple[int, ...], itemsize: int) -> int:
+    """Bytes of a .npy file of this shape (the format's 128-byte header for small shapes)."""
+    n = itemsize
+    for d in shape:
+        n *= d
+    return 128 + n
 
 
 class _HashingWriter(io.RawIOBase):
@@ -78,13 +90,29 @@ def split_member(name: str) -> tuple[str, str]:
 
 
 def iter_samples(fileobj, url: str = "", select=None) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Group a tar stream's members into (key, {ext: bytes}), in file order (webdataset's reader).
+    """Group a tar's members into (key, {ext: bytes}), in file order, as webdataset groups them.
 
-    ``select(ext)`` keeps only the members it accepts; the others are skipped without copying.
+    The tar is read in seekable mode: each kept member's body is one read call, and members that
+    ``select(ext)`` rejects are skipped with a seek. (webdataset's streaming reader assembles every
+    body from 512-byte blocks and joins them: a third of the stream's time for 10 MB feature
+    members; BENCHMARKS.md.) Only regular files are members; ``url`` names the tar in errors.
     """
-    files = tar_file_expander([{"url": url, "stream": fileobj}],
-                              select_files=(lambda name: select(split_member(name)[1])) if select else None)
-    for sample in group_by_keys(files, lcase=False):
-        key = sample.pop("__key__")
-        sample.pop("__url__", None)
-        yield key, sample
+    try:
+        tar = tarfile.open(fileobj=fileobj, mode="r:")
+    except tarfile.TarError as err:
+        raise tarfile.ReadError(f"{url or 'tar'}: not a readable tar ({err})") from None
+    with tar:
+        key, sample = None, {}
+        for info in tar:
+            if not info.isreg():
+                continue
+            k, ext = split_member(info.name)
+            if select is not None and not select(ext):
+                continue
+            if k != key:
+                if sample:
+                    yield key, sample
+                key, sample = k, {}
+            sample[ext] = tar.extractfile(info).read()
+        if sample:
+            yield key, sample

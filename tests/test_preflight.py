@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.preflight import model_stage_bytes, preflight
+from pipeline.model_stages import model_stage
+from pipeline.preflight import preflight
 from pipeline.sources.vigor import read_vigor
 from tests.conftest import small_config
 
@@ -45,8 +46,8 @@ def test_feature_bytes_follow_the_configured_sizes():
     from pipeline.config import load_config
 
     config = load_config("vigor")  # FG2's ViT-L/14 sizes: 51 x 102 and 45 x 45 tokens of 1024 channels
-    fp16, _ = model_stage_bytes(config, "dinov2")
+    fp16, _ = model_stage("dinov2").stored_bytes(config)
     assert fp16 == pytest.approx((51 * 102 + 45 * 45) * 1024 * 2, rel=0.01)  # about 14.8 MB
     config["dinov2"]["dtype"] = "int8"
-    int8, _ = model_stage_bytes(config, "dinov2")
+    int8, _ = model_stage("dinov2").stored_bytes(config)
     assert int8 == pytest.approx(fp16 / 2, rel=0.01)

@@ -1,10 +1,47 @@
-"""What every source shares: protocol roles and the seeded validation fold."""
+"""What every source shares: the source description and index, layout errors, protocol roles,
+the seeded validation fold, label-file reading and key safety."""
 
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
-from pipeline.records import QuarantineRow, in_validation_fold
+from pipeline.records import QuarantineRow, Sample, in_validation_fold
+from viewbridge.errors import UserError
+
+
+class LayoutError(UserError):
+    """The root does not hold the expected layout; the message says what is missing."""
+
+
+@dataclass
+class SourceIndex:
+    """A source's reading of a root: the samples to write, the inputs already refused, counts, facts."""
+
+    samples: list[Sample]
+    quarantine: list[QuarantineRow]
+    inputs: int
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Source:
+    """A dataset layout: how to read a root (local path or fsspec URL) into a SourceIndex.
+
+    ``read(root, config, accept)`` never decodes an image; it names every missing folder or file
+    (LayoutError for the layout, ``missing_file`` quarantine rows for samples), so the dry run and
+    the job see the same plan. ``accept``: keep only these keys, when the source supports lists.
+    """
+
+    name: str
+    layout: str  # the on-disk layout in one line, for errors and --help
+    read: Callable[[str, dict, set[str] | None], SourceIndex]
+
+
+def join(base: str, *parts: str) -> str:
+    """An fsspec path below ``base``."""
+    return "/".join([base.rstrip("/"), *parts])
 
 
 def protocol_roles(key: str, city: str, same_area: str, in_cross_area: bool,

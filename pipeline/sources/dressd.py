@@ -1,4 +1,4 @@
-"""The DReSS-D layout (Slice-Loc; REFERENCE.md §2): split files -> samples.
+"""The DReSS-D layout (Slice-Loc; docs/source-formats.md): split files -> samples.
 
 ```
 <root>/<City>/panorama/<City>,<panoid>,<lat>,<lon>,<hei>,<year>.jpg
@@ -18,13 +18,16 @@ import fsspec
 
 from pipeline.records import QuarantineRow, Sample
 from pipeline.sources.common import (
+    LayoutError,
+    Source,
+    SourceIndex,
     file_names,
+    join,
     missing_protocol_splits,
     protocol_roles,
     read_label_text,
     refuse_unsafe_key,
 )
-from pipeline.sources.vigor import LayoutError, SourceIndex, _join
 
 CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
 CROSS_AREA_TRAIN = ("Tokyo", "Rio", "London")
@@ -61,24 +64,24 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
     are not inputs at all (the paper's manually checked CVFM pairs are such a list).
     """
     fs, base = fsspec.core.url_to_fs(root)
-    if not fs.isdir(_join(base, SPLIT_DIR)):
+    if not fs.isdir(join(base, SPLIT_DIR)):
         raise LayoutError(f"{root}: no DReSS-D split folder. Expected {SPLIT_DIR}/<City>/ holding "
                           f"{', '.join(v + '.txt' for v in SPLIT_FILES.values())}, and <City>/panorama/, "
                           "<City>/depth/North/, <City>/sat_img/<panoid>/ beside it")
     samples, quarantine, inputs, accepted = [], [], 0, set()
     present, missing, fingerprint, label_files = [], [], hashlib.sha256(), {}
     for city in CITIES:
-        split_folder = _join(base, SPLIT_DIR, city)
-        if not fs.isdir(split_folder) or not fs.isdir(_join(base, city, "panorama")):
+        split_folder = join(base, SPLIT_DIR, city)
+        if not fs.isdir(split_folder) or not fs.isdir(join(base, city, "panorama")):
             missing.append(city)
             continue
         present.append(city)
-        panos = file_names(fs, _join(base, city, "panorama"))
-        sat_dirs = file_names(fs, _join(base, city, "sat_img"))
+        panos = file_names(fs, join(base, city, "panorama"))
+        sat_dirs = file_names(fs, join(base, city, "sat_img"))
         entries: dict[str, dict] = {}
         refused: set[str] = set()
         for role, name in SPLIT_FILES.items():
-            path = _join(split_folder, f"{name}.txt")
+            path = join(split_folder, f"{name}.txt")
             if not fs.isfile(path):
                 continue
             text = read_label_text(fs, path)
@@ -120,10 +123,10 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
                     entries[panoid]["same_area"] = role
         for panoid, e in entries.items():
             key = f"{city}_{panoid}"
-            sat_dir = _join(base, city, "sat_img", panoid)
+            sat_dir = join(base, city, "sat_img", panoid)
             if e["pano"] not in panos:
                 quarantine.append(QuarantineRow(key, e["source"], "missing_file",
-                                                f"{_join(base, city, 'panorama', e['pano'])}: panorama "
+                                                f"{join(base, city, 'panorama', e['pano'])}: panorama "
                                                 "listed in the split is missing"))
                 continue
             if panoid not in sat_dirs:
@@ -133,20 +136,29 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
             roles = protocol_roles(key, city, e.get("same_area", ""), bool(e.get("cross_area")),
                                    CROSS_AREA_TRAIN, split_seed, val_fraction)
             samples.append(Sample(
-                key=key, city=city, pano_path=_join(base, city, "panorama", e["pano"]),
+                key=key, city=city, pano_path=join(base, city, "panorama", e["pano"]),
                 sat_path=f"{sat_dir}/satellite.jpg", pano_name=e["pano"], sat_name=f"sat_img/{panoid}",
                 lat=float(e["parts"][2]), lon=float(e["parts"][3]), cam_x_src=float("nan"),
                 cam_y_src=float("nan"), src_gsd=float("nan"), yaw=0.0, roles=roles, source=e["source"],
                 extra={"tl_pos": f"{sat_dir}/tl_pos.txt",
-                       "depth": _join(base, city, "depth", "North", depth_name(e["pano"])),
+                       "depth": join(base, city, "depth", "North", depth_name(e["pano"])),
                        "rands": e["rands"], "camera_height_m": float(e["parts"][4])}))
     if not present:
         raise LayoutError(f"{root}: none of the DReSS-D cities {', '.join(CITIES)} has a split folder "
                           f"under {SPLIT_DIR}/ and images under <root>/<City>/panorama/")
-    info = {"root": root, "label_folder": _join(base, SPLIT_DIR), "cities": present,
+    info = {"root": root, "label_folder": join(base, SPLIT_DIR), "cities": present,
             "missing_cities": missing,
             "missing_splits": missing_protocol_splits(present, CROSS_AREA_TRAIN, CROSS_AREA_TEST),
             "split_fingerprint": fingerprint.hexdigest(), "label_files": label_files}
     if accept is not None:
         info["accept_list_unmatched"] = sorted(accept - accepted)
     return SourceIndex(samples, quarantine, inputs, info)
+
+
+def read(root: str, config: dict, accept: set[str] | None = None) -> SourceIndex:
+    """The registry's reader: :func:`read_dressd` with the config's split settings."""
+    return read_dressd(root, config["val_fraction"], config["split_seed"], accept)
+
+
+SOURCE = Source("dressd", f"{SPLIT_DIR}/<City>/*.txt, <City>/panorama/, <City>/depth/North/, "
+                "<City>/sat_img/<panoid>/{satellite.jpg,tl_pos.txt}", read)

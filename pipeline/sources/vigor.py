@@ -1,4 +1,4 @@
-"""The VIGOR layout (REFERENCE.md §1): label files -> samples, bad lines -> quarantine rows.
+"""The VIGOR layout (docs/source-formats.md): label files -> samples, bad lines -> quarantine rows.
 
 Reads a local path or any fsspec URL. Label folders: ``splits__corrected/`` (preferred, with or
 without the ``__corrected`` suffix) or the original ``splits/``; or a folder the user names.
@@ -7,20 +7,22 @@ without the ``__corrected`` suffix) or the original ``splits/``; or a folder the
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
 
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
 from pipeline.sources.common import (
+    LayoutError,
+    Source,
+    SourceIndex,
     file_names,
+    join,
     missing_protocol_splits,
     protocol_roles,
     read_label_text,
     refuse_unsafe_key,
 )
 from viewbridge import geometry
-from viewbridge.errors import UserError
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
 CROSS_AREA_TRAIN = ("NewYork", "Seattle")
@@ -30,37 +32,21 @@ LABEL_FILES = {"train": "same_area_balanced_train", "test": "same_area_balanced_
 LABEL_FOLDERS = {"corrected": "splits__corrected", "original": "splits"}
 
 
-class LayoutError(UserError):
-    """The root does not hold the expected layout; the message says what is missing."""
-
-
-@dataclass
-class SourceIndex:
-    samples: list[Sample]
-    quarantine: list[QuarantineRow]
-    inputs: int
-    info: dict = field(default_factory=dict)
-
-
-def _join(base: str, *parts: str) -> str:
-    return "/".join([base.rstrip("/"), *parts])
-
-
 def label_folder(fs, base: str, labels: str) -> str:
     if labels in LABEL_FOLDERS:
-        folder = _join(base, LABEL_FOLDERS[labels])
+        folder = join(base, LABEL_FOLDERS[labels])
         if not fs.isdir(folder):
             raise LayoutError(f"{folder}: label folder not found (labels={labels!r})")
         return folder
     if labels == "auto":
         for name in ("splits__corrected", "splits"):
-            if fs.isdir(_join(base, name)):
-                return _join(base, name)
+            if fs.isdir(join(base, name)):
+                return join(base, name)
         raise LayoutError(
             f"{base}: no VIGOR label folder. Expected splits__corrected/<City>/ or splits/<City>/ "
             f"holding {', '.join(v + '.txt' for v in LABEL_FILES.values())}, and <City>/panorama/, "
             "<City>/satellite/ beside them")
-    folder = labels if "://" in labels or labels.startswith("/") else _join(base, labels)
+    folder = labels if "://" in labels or labels.startswith("/") else join(base, labels)
     if not fs.isdir(folder):
         raise LayoutError(f"{folder}: label folder not found")
     return folder
@@ -69,7 +55,7 @@ def label_folder(fs, base: str, labels: str) -> str:
 def read_label_file(fs, folder: str, name: str) -> tuple[str, list[str]] | None:
     """(path, lines) of ``name__corrected.txt`` or ``name.txt``; None if neither exists."""
     for candidate in (f"{name}__corrected.txt", f"{name}.txt"):
-        path = _join(folder, candidate)
+        path = join(folder, candidate)
         if fs.isfile(path):
             return path, read_label_text(fs, path).splitlines()
     return None
@@ -107,14 +93,14 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
     inputs = 0
     present, missing, fingerprint, label_files = [], [], hashlib.sha256(), {}
     for city in CITIES:
-        city_folder = _join(folder, city)
+        city_folder = join(folder, city)
         files = {role: read_label_file(fs, city_folder, name) for role, name in LABEL_FILES.items()}
-        if not any(files.values()) or not fs.isdir(_join(base, city, "panorama")):
+        if not any(files.values()) or not fs.isdir(join(base, city, "panorama")):
             missing.append(city)
             continue
         present.append(city)
-        panos = file_names(fs, _join(base, city, "panorama"))
-        sats = file_names(fs, _join(base, city, "satellite"))
+        panos = file_names(fs, join(base, city, "panorama"))
+        sats = file_names(fs, join(base, city, "satellite"))
         entries: dict[str, dict] = {}
         refused: set[str] = set()
         for role in ("train", "test", "all"):
@@ -166,18 +152,18 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                 skey = key if k == 0 else f"{key}_sp{k}"
                 if pano not in panos:
                     quarantine.append(QuarantineRow(skey, entry["source"], "missing_file",
-                                                    f"{_join(base, city, 'panorama', pano)}: "
+                                                    f"{join(base, city, 'panorama', pano)}: "
                                                     "panorama listed in the labels is missing"))
                     continue
                 if sat not in sats:
                     quarantine.append(QuarantineRow(skey, entry["source"], "missing_file",
-                                                    f"{_join(base, city, 'satellite', sat)}: "
+                                                    f"{join(base, city, 'satellite', sat)}: "
                                                     "satellite image listed in the labels is missing"))
                     continue
                 cam_x, cam_y = geometry.vigor_delta_to_camera_px(d_row, d_col)
                 samples.append(Sample(
-                    key=skey, city=city, pano_path=_join(base, city, "panorama", pano),
-                    sat_path=_join(base, city, "satellite", sat), pano_name=pano, sat_name=sat,
+                    key=skey, city=city, pano_path=join(base, city, "panorama", pano),
+                    sat_path=join(base, city, "satellite", sat), pano_name=pano, sat_name=sat,
                     lat=float(lat), lon=float(lon), cam_x_src=float(cam_x), cam_y_src=float(cam_y),
                     src_gsd=geometry.VIGOR_GSD[city], yaw=0.0, roles=roles, source=entry["source"],
                     sat_index=k))
@@ -189,3 +175,14 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
             "missing_splits": missing_protocol_splits(present, CROSS_AREA_TRAIN, CROSS_AREA_TEST),
             "split_fingerprint": fingerprint.hexdigest(), "label_files": label_files}
     return SourceIndex(samples, quarantine, inputs, info)
+
+
+def read(root: str, config: dict, accept: set[str] | None = None) -> SourceIndex:
+    """The registry's reader: :func:`read_vigor` with the config's label and split settings."""
+    if accept:
+        raise LayoutError("VIGOR has no accept list: every labelled panorama is an input")
+    return read_vigor(root, config["labels"], config["semi_positives"], config["val_fraction"], config["split_seed"])
+
+
+SOURCE = Source("vigor", "splits__corrected/<City>/{same_area_balanced_train,same_area_balanced_test,"
+                "pano_label_balanced}.txt (or splits/), <City>/panorama/, <City>/satellite/", read)
