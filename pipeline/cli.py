@@ -6,6 +6,8 @@ import sys
 
 import click
 
+from pipeline.sources import PREPARE_DATASETS
+
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def main() -> None:
@@ -48,7 +50,7 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
 
 
 @main.command()
-@click.option("--dataset", type=click.Choice(["vigor", "dressd"]), required=True)
+@click.option("--dataset", type=click.Choice(PREPARE_DATASETS), required=True)
 @click.option("--root", required=True, help="Dataset root: a local path or an fsspec URL.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--workers", default=2, show_default=True, help="LocalCluster worker processes.")
@@ -219,19 +221,14 @@ def verify(manifest: str, no_decode: bool) -> None:
 def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -> None:
     """Draw one sample: panorama with compass marks, satellite crop with camera and north;
     for CVFM, the ground pixels projected onto the satellite image (and matches, if given)."""
+    from pipeline.dataset import open_dataset
     from pipeline.inspect_sample import inspect_cvfm, inspect_images
-    from pipeline.manifest import load_manifest
 
-    if key is None:
-        from pipeline.manifest import table_url
-        from pipeline.remote import read_parquet
-
-        key = read_parquet(table_url(manifest, load_manifest(manifest), "index"), columns=["key"])["key"][0].as_py()
+    dataset = open_dataset(manifest)
+    key = key or dataset.table("index", columns=["key"])["key"][0].as_py()
+    draw = inspect_cvfm if dataset.kind == "cvfm" else inspect_images
     try:
-        if load_manifest(manifest)["dataset"] == "cvfm":
-            meta = inspect_cvfm(manifest, key, out_png, matches)
-        else:
-            meta = inspect_images(manifest, key, out_png)
+        meta = draw(manifest, key, out_png, matches) if dataset.kind == "cvfm" else draw(manifest, key, out_png)
     except KeyError as err:
         raise click.ClickException(str(err.args[0])) from None
     click.echo(f"inspect: {key} ({meta['city']}) -> {out_png}")

@@ -24,12 +24,12 @@ from tqdm import tqdm
 
 from pipeline import models
 from pipeline.atomic import atomic_write
+from pipeline.dataset import Dataset, open_dataset
 from pipeline.evaluate_matches import COLUMNS
-from pipeline.manifest import load_manifest, table_url
-from pipeline.remote import read_parquet
 from pipeline.stages import features
 from pipeline.stages.height import inverse_depth
 from pipeline.stream import open_stream
+from pipeline.training import token_width
 from viewbridge import dense_matching, matches
 from viewbridge.batch import batch_to
 from viewbridge.errors import UserError
@@ -63,6 +63,7 @@ class PredictOptions:
 @dataclass
 class Plan:
     """What :func:`check_inputs` resolved: pairs to predict, stream fields, the depth convention."""
+    dataset: Dataset
     keys: list[str]
     meta: dict[str, dict]
     fields: tuple[str, ...]
@@ -70,27 +71,17 @@ class Plan:
     backbone: dict  # the dataset's dinov2 section: the input sizes the online backbone uses
 
 
-def feature_width(manifest_url: str, manifest: dict) -> int | None:
-    """Channels of the dataset's cached tokens: recorded in the manifest, else read from one sample."""
-    entry = manifest["fields"].get("grd_dino.npy")
-    if entry is None:
-        return None
-    if isinstance(entry.get("channels"), int):
-        return entry["channels"]
-    first = next(iter(open_stream(manifest_url, "all", fields=("grd_dino", "meta"), batch_size=1, shuffle=False)))
-    return int(first["grd_dino"].shape[-1])
-
-
 def check_inputs(manifest_url: str, model_cfg: ModelConfig, opts: PredictOptions) -> Plan:
     """Clear errors before any work: not CVFM, unknown keys, no features, another feature width,
     no images for an online backbone or a depth model, no depth for dense maps."""
-    manifest = load_manifest(manifest_url)
+    dataset = open_dataset(manifest_url)
+    manifest = dataset.manifest
     if manifest["dataset"] != "cvfm":
         raise PredictionError(f"{manifest_url}: a {manifest['dataset']!r} dataset, not CVFM (build one with "
                               "`pipeline build-cvfm --stages images,dinov2 --dinov2 DIR`)")
     if opts.policy not in matches.POLICIES:
         raise PredictionError(f"--per-ground-cell {opts.policy!r}: expected one of {', '.join(matches.POLICIES)}")
-    index = read_parquet(table_url(manifest_url, manifest, "index")).select(list(META_COLUMNS)).to_pylist()
+    index = dataset.table("index", columns=list(META_COLUMNS)).to_pylist()
     meta = {r["key"]: r for r in index}
     unknown = sorted(set(opts.keys) - set(meta))
     if unknown:
@@ -104,11 +95,11 @@ def check_inputs(manifest_url: str, model_cfg: ModelConfig, opts: PredictOptions
                                   "online backbone (--dinov2); rebuild with images")
         fields = ["pano", "sat", "meta"]
     else:
-        width = feature_width(manifest_url, manifest)
-        if width is None:
+        if not dataset.has("grd_dino.npy"):
             raise PredictionError(f"{manifest_url}: the CVFM dataset has no cached DINOv2 features; build it with "
                                   "`pipeline build-cvfm ... --stages images,dinov2 --dinov2 DIR`, or pass "
                                   "--dinov2 DIR to compute them here")
+        width = token_width(dataset)
         fields = ["grd_dino", "sat_dino", "meta"]
     if width != model_cfg.feature_dim:
         raise PredictionError(f"the checkpoint reads {model_cfg.feature_dim}-channel features but the features "
@@ -119,7 +110,7 @@ def check_inputs(manifest_url: str, model_cfg: ModelConfig, opts: PredictOptions
         if opts.depth_model and "pano" not in fields:
             fields.insert(0, "pano")
     keys = sorted(opts.keys) if opts.keys else sorted(meta)
-    return Plan(keys, meta, tuple(fields), convention, manifest["config"]["dinov2"])
+    return Plan(dataset, keys, meta, tuple(fields), convention, manifest["config"]["dinov2"])
 
 
 def check_depth_source(opts: PredictOptions, has_images: bool) -> str:
@@ -168,7 +159,7 @@ def predict(manifest_url: str, checkpoint: str, opts: PredictOptions, progress: 
         raise PredictionError(f"{opts.ground_depth}: no ground depth for {len(absent)} pair(s), e.g. {absent[0]}")
     depth_model = models.load_depth_anything(opts.depth_model, device, "float32") if opts.depth_model else None
     backbone = models.load_dinov2(opts.dinov2, device, "float32") if opts.dinov2 else None
-    stream = open_stream(manifest_url, "all", fields=plan.fields, batch_size=opts.batch_size, shuffle=False,
+    stream = open_stream(plan.dataset, "all", fields=plan.fields, batch_size=opts.batch_size, shuffle=False,
                          orientation="known", headings="frozen")
     generator = torch.Generator().manual_seed(opts.seed)
     rows, dense, scales = [], ({} if opts.dense else None), []

@@ -26,27 +26,20 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
-from webdataset.filters import _shuffle
 
 from pipeline.buffer_pool import BufferPool
 from pipeline.codecs import MemberError, decode_image_into, decode_member, image_shape
+from pipeline.dataset import Dataset
 from pipeline.manifest import load_manifest, shard_url
+from pipeline.model_stages import stream_members
 from pipeline.remote import LocalVerifier, ShardCache, check_inside, check_relative_url, fetch_verified, is_local
 from pipeline.shards import iter_samples
 from pipeline.stages.features import decode_tokens
 from viewbridge import geometry
 from viewbridge.errors import UserError
 
-# Stream field -> the tar member extensions that can hold it.
-FIELD_MEMBERS = {
-    "pano": ("pano.jpg",),
-    "sat": ("sat.png", "sat.jpg"),
-    "meta": ("json",),
-    "grd_dino": ("grd_dino.npy",),
-    "sat_dino": ("sat_dino.npy",),
-    "height": ("height.npy",),
-    "height_layer": ("height_layer.npy",),
-}
+# Stream field -> the tar member extensions that can hold it: the images stage's, then every model stage's.
+FIELD_MEMBERS = {"pano": ("pano.jpg",), "sat": ("sat.png", "sat.jpg"), "meta": ("json",), **stream_members()}
 IMAGE_FIELDS = ("pano", "sat")  # decoded straight into the batch's uint8 buffers
 ORIENTATIONS = ("known", "unknown")
 
@@ -73,6 +66,7 @@ class StreamConfig:
     verify: str = "once"  # local shards: "once" (re-hash only when changed) | "always"
     headings: str = "random"  # random: drawn per (seed, epoch, key) | frozen: frozen_heading_change(key, orientation)
     dequantize: str = "cpu"  # int8 tokens: cpu (float16 batches) | device (int8 + <field>_scale; viewbridge.batch)
+    manifest: dict | None = field(default=None, compare=False, repr=False)  # already loaded (pipeline.dataset)
 
     def __post_init__(self):
         """Refuse argument values the stream cannot honour, saying what is allowed."""
@@ -134,7 +128,7 @@ def frozen_heading_change(key: str, orientation: str) -> float:
 
 def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]:
     """(manifest, shards of the split in manifest order, field -> member extension)."""
-    manifest = load_manifest(config.manifest_url, allow_unsafe=config.allow_unsafe)
+    manifest = config.manifest or load_manifest(config.manifest_url, allow_unsafe=config.allow_unsafe)
     if config.split != "all" and config.split not in manifest["splits"]:
         raise StreamError(f"{config.manifest_url}: no split {config.split!r}; "
                           f"available: all, {', '.join(sorted(manifest['splits']))}")
@@ -170,6 +164,20 @@ def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]
             skip |= set(e.get("missing_keys", []))
         refs.append(ShardRef(name, entries["images"]["nsamples"] - len(skip), urls, frozenset(skip)))
     return manifest, refs, members
+
+
+def buffer_shuffle(items: Iterator, size: int, rng: random.Random) -> Iterator:
+    """A seeded shuffle buffer: once ``size`` items are held, each new one releases a random held
+    item; the last ones come out in random order. Deterministic for the same ``rng`` seed."""
+    held: list = []
+    for item in items:
+        held.append(item)
+        if len(held) >= size:
+            k = rng.randrange(len(held))
+            held[k], held[-1] = held[-1], held[k]
+            yield held.pop()
+    rng.shuffle(held)
+    yield from held
 
 
 def epoch_order(refs: list[ShardRef], shuffle: bool, seed: int, epoch: int) -> list[ShardRef]:
@@ -288,11 +296,11 @@ class ShardStream(IterableDataset):
     """The per-rank dataset; each DataLoader worker reads its own contiguous range."""
 
     def __init__(self, config: StreamConfig, epoch: int, rank: int, world: int, workers: int,
-                 skip_batches: list[int] | None = None, first_worker: int = 0):
+                 skip_batches: list[int] | None = None, first_worker: int = 0, resolved: tuple | None = None):
         super().__init__()
         self.config, self.epoch, self.rank, self.world = config, epoch, rank, world
         self.workers = max(workers, 1)
-        self.manifest, self.refs, self.members = resolve(config)
+        self.manifest, self.refs, self.members = resolved or resolve(config)
         self.skip_batches = skip_batches or [0] * self.workers
         self.first_worker = first_worker  # DataLoader worker 0 reads this logical worker's range
 
@@ -343,8 +351,7 @@ class ShardStream(IterableDataset):
         raw = self._raw(worker)
         if self.config.shuffle:
             rng = random.Random(f"{self.config.seed}/{self.epoch}/{self.rank}/{worker}")
-            raw = _shuffle(raw, bufsize=self.config.shuffle_buffer,
-                           initial=self.config.shuffle_buffer, rng=rng)
+            raw = buffer_shuffle(raw, self.config.shuffle_buffer, rng)
         batches = self._batches(raw, self.skip_batches[worker])
         pool = None if info else BufferPool()  # workers hand batches over in fresh shared memory
         if self.config.decode_threads > 1:
@@ -566,8 +573,9 @@ class StreamLoader:
 
     def __iter__(self):
         skip, first = resume_point(self.batches_done, self._counts())
-        dataset = ShardStream(self.config, self.epoch, self.rank, self.world,
-                              max(self.num_workers, 1), skip, first)
+        probe = self._probe  # resolved once: every epoch reuses the manifest and shard list
+        dataset = ShardStream(self.config, self.epoch, self.rank, self.world, max(self.num_workers, 1), skip, first,
+                              (probe.manifest, probe.refs, probe.members))
         loader = DataLoader(dataset, batch_size=None, num_workers=self.num_workers)
         for batch in loader:
             self.batches_done += 1
@@ -575,7 +583,7 @@ class StreamLoader:
         self.batches_done = 0  # a finished pass: the next one replays the epoch (set_epoch to move on)
 
 
-def open_stream(manifest_url: str, split: str, fields=("pano", "sat", "meta"), batch_size: int = 24,
+def open_stream(dataset: str | Dataset, split: str, *, fields=("pano", "sat", "meta"), batch_size: int = 24,
                 shuffle: bool = True, seed: int = 0, epoch: int = 0, num_workers: int = 0,
                 orientation: str = "known", rank: int | None = None, world_size: int | None = None,
                 even: str = "pad", cache_dir: str | None = None, cache_bytes: int | None = None,
@@ -584,14 +592,17 @@ def open_stream(manifest_url: str, split: str, fields=("pano", "sat", "meta"), b
                 dequantize: str = "cpu") -> StreamLoader:
     """A resumable, distributed-aware stream of batches over one split of a prepared dataset.
 
-    ``num_workers`` DataLoader processes split the rank's samples; ``decode_threads`` decode a
-    batch in threads inside each process, which avoids copying decoded images between processes
-    (often the faster way to use a few cores). ``headings="frozen"`` gives every sample of an
-    ``unknown`` / ``20`` / ``30`` stream its fixed test heading (:func:`frozen_heading_change`).
+    ``dataset``: a manifest URL, or a :class:`pipeline.dataset.Dataset` already opened (its manifest
+    is not read again). ``num_workers`` DataLoader processes split the rank's samples;
+    ``decode_threads`` decode a batch in threads inside each process, which avoids copying decoded
+    images between processes (often the faster way to use a few cores). ``headings="frozen"`` gives
+    every sample of an ``unknown`` / ``20`` / ``30`` stream its fixed test heading
+    (:func:`frozen_heading_change`).
     """
-    config = StreamConfig(manifest_url=manifest_url, split=split, fields=tuple(fields), batch_size=batch_size,
+    url, manifest = (dataset.url, dataset.manifest) if isinstance(dataset, Dataset) else (dataset, None)
+    config = StreamConfig(manifest_url=url, split=split, fields=tuple(fields), batch_size=batch_size,
                           shuffle=shuffle, seed=seed, orientation=str(orientation), even=even,
                           shuffle_buffer=shuffle_buffer, cache_dir=cache_dir, cache_bytes=cache_bytes,
                           allow_unsafe=allow_unsafe, decode_threads=decode_threads, verify=verify,
-                          headings=headings, dequantize=dequantize)
+                          headings=headings, dequantize=dequantize, manifest=manifest)
     return StreamLoader(config, epoch, num_workers, rank, world_size)

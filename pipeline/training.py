@@ -15,6 +15,7 @@ import torch
 from pipeline import models
 from pipeline.allocator import keep_freed_memory
 from pipeline.config import load_config
+from pipeline.dataset import Dataset, open_dataset
 from pipeline.stream import StreamError, dist_info, open_stream
 from viewbridge.evaluate import evaluate_loader, summarize
 from viewbridge.model.config import ModelConfig
@@ -27,8 +28,8 @@ def train_config(path: str, overrides: tuple[str, ...]) -> dict:
     return load_config("train/vigor", path, overrides)
 
 
-def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, orientation=None,
-            distributed: bool = False):
+def _stream(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields=FIELDS, orientation=None,
+             distributed: bool = False):
     """The split's stream. ``stream.batch_size`` is the batch over all ranks: a distributed
     (training) stream reads this rank's share in batches of batch_size / world size. Training
     draws random headings; validation and evaluation (``shuffle=False``) use the frozen ones."""
@@ -37,7 +38,7 @@ def _stream(manifest: str, split: str, cfg: dict, shuffle: bool, fields=FIELDS, 
     if s["batch_size"] % world:
         raise StreamError(f"stream.batch_size={s['batch_size']} is the batch over all ranks and must "
                           f"divide evenly among the {world} ranks")
-    return open_stream(manifest, split, fields=fields, batch_size=s["batch_size"] // world, shuffle=shuffle,
+    return open_stream(dataset, split, fields=fields, batch_size=s["batch_size"] // world, shuffle=shuffle,
                        seed=cfg["train"]["seed"], num_workers=s["num_workers"],
                        orientation=str(orientation or s["orientation"]), shuffle_buffer=s["shuffle_buffer"],
                        decode_threads=s["decode_threads"], rank=rank, world_size=world,
@@ -74,10 +75,10 @@ def check_height_supervision(manifest: dict, cfg: dict) -> None:
                           "or train without them (--set train.use_height_loss=false)")
 
 
-def model_inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, orientation=None,
-            distributed: bool = False):
+def model_inputs(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields, orientation=None,
+                 distributed: bool = False):
     """The stream the model reads: cached tokens, or images turned into tokens by the online backbone."""
-    loader = _stream(manifest, split, cfg, shuffle, fields, orientation, distributed)
+    loader = _stream(dataset, split, cfg, shuffle, fields, orientation, distributed)
     if cfg["backbone"]["source"] != "online":
         return loader
     from pipeline.online_backbone import OnlineFeatures
@@ -86,30 +87,33 @@ def model_inputs(manifest: str, split: str, cfg: dict, shuffle: bool, fields, or
 
 
 def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> dict:
-    from pipeline.manifest import load_manifest
-
     keep_freed_memory()
-    manifest = load_manifest(manifest_url)
-    fields = check_inputs(manifest, split, cfg)
-    check_height_supervision(manifest, cfg)
+    dataset = open_dataset(manifest_url)  # read once; every stream below reuses it
+    fields = check_inputs(dataset.manifest, split, cfg)
+    check_height_supervision(dataset.manifest, cfg)
     tc = TrainConfig(**cfg["train"], known_orientation=cfg["stream"]["orientation"] == "known")  # before any stream
-    loader = model_inputs(manifest_url, split, cfg, True, fields, distributed=True)
+    loader = model_inputs(dataset, split, cfg, True, fields, distributed=True)
     feature_dim = cfg["model"]["feature_dim"]
     if feature_dim == "auto":
-        if cfg["backbone"]["source"] == "online":
-            feature_dim = loader.feature_dim
-        else:
-            first = next(iter(_stream(manifest_url, split, cfg, shuffle=False, fields=("grd_dino", "meta"))))
-            feature_dim = int(first["grd_dino"].shape[-1])
+        feature_dim = loader.feature_dim if cfg["backbone"]["source"] == "online" else token_width(dataset)
     tc = replace(tc, model=ModelConfig.from_section(cfg["model"], feature_dim))
     val_split = cfg["stream"]["val_split"]
     if val_split == "auto":
         val_split = split.replace("/train", "/val")
-    val = model_inputs(manifest_url, val_split, cfg, False, fields) if val_split not in (split, "none") else None
+    val = model_inputs(dataset, val_split, cfg, False, fields) if val_split not in (split, "none") else None
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "config.json").write_text(json.dumps({"manifest": manifest_url, "split": split, **cfg},
                                                       indent=1))
     return train(tc, loader, out, val, log=log)
+
+
+def token_width(dataset: Dataset) -> int:
+    """Channels of the dataset's cached tokens: recorded in the manifest, else read from one sample."""
+    width = dataset.feature_width()
+    if width is None:  # a manifest written before the width was recorded
+        first = next(iter(open_stream(dataset, "all", fields=("grd_dino", "meta"), batch_size=1, shuffle=False)))
+        width = int(first["grd_dino"].shape[-1])
+    return width
 
 
 def roll_method(orientation: str, cfg: dict, approximate_roll: bool) -> str:
@@ -130,14 +134,13 @@ def roll_method(orientation: str, cfg: dict, approximate_roll: bool) -> str:
 
 def run_evaluate(manifest_url: str, split: str, checkpoint: str, orientation: str, ransac: bool,
                  cfg: dict, out_dir: str | None, approximate_roll: bool = False) -> tuple[dict, list[dict]]:
-    from pipeline.manifest import load_manifest
-
     keep_freed_memory()
     roll = roll_method(orientation, cfg, approximate_roll)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model, _ = load_model(checkpoint, device)
-    fields = check_inputs(load_manifest(manifest_url), split, cfg, ("grd_dino", "sat_dino", "meta"))
-    loader = model_inputs(manifest_url, split, cfg, False, fields, orientation)
+    dataset = open_dataset(manifest_url)
+    fields = check_inputs(dataset.manifest, split, cfg, ("grd_dino", "sat_dino", "meta"))
+    loader = model_inputs(dataset, split, cfg, False, fields, orientation)
     records = evaluate_loader(model, loader, device, use_ransac=ransac, known_orientation=orientation == "known")
     for r in records:
         r["roll"] = roll

@@ -227,3 +227,23 @@ def test_unknown_split_and_field_are_clear_errors(dataset):
         open_stream(str(dataset / "manifest.json"), "same_area/trian")
     with pytest.raises(StreamError, match="field 'grd_dino' is not in this dataset"):
         open_stream(str(dataset / "manifest.json"), "same_area/test", fields=("grd_dino",))
+
+
+def test_our_tar_reader_yields_what_webdataset_reads(dataset):
+    """Shards are WebDataset tars: webdataset's own pipeline reads the same samples, members and bytes
+    as the seekable reader the stream uses (and a member filter only drops members)."""
+    import webdataset as wds
+
+    from pipeline.shards import iter_samples
+
+    tars = sorted((dataset / "shards").rglob("*.tar"))
+    assert tars
+    for tar in tars:
+        with open(tar, "rb") as f:
+            ours = list(iter_samples(f, str(tar)))
+        theirs = [(s.pop("__key__"), {k: v for k, v in s.items() if not k.startswith("__")})
+                  for s in wds.WebDataset(str(tar), shardshuffle=False, empty_check=False)]
+        assert ours == theirs and ours
+        with open(tar, "rb") as f:
+            only_json = list(iter_samples(f, str(tar), select={"json"}.__contains__))
+        assert only_json == [(k, {"json": m["json"]}) for k, m in ours]
