@@ -237,3 +237,15 @@ def test_a_lifted_ground_cell_projects_onto_its_own_ray():
     np.testing.assert_allclose(rays * np.linalg.norm(points[far], axis=1)[:, None], points[far], atol=1e-9)
     east, north = geometry.sat_pixel_to_enu(sat[:, 0], sat[:, 1], 100, 100, 0.25)
     np.testing.assert_allclose(np.stack([east, north], 1), points[:, :2], atol=1e-9)
+
+
+def test_dense_cli_runs_depth_anything_on_the_stored_panoramas(featured_cvfm, runs, tiny_models, tmp_path):
+    manifest = str(featured_cvfm / "manifest.json")
+    key = _held_out(featured_cvfm)[0]
+    run = subprocess.run([PIPELINE, "predict-matches", "--cvfm", manifest, "--checkpoint", str(runs["trained"]),
+                          "--dense", "--depth-model", tiny_models["depth-anything"], "--key", key, "--out",
+                          str(tmp_path / "dense.npz"), "--no-progress"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "depth disparity" in run.stdout  # the tiny model is a relative one: its output is a disparity
+    with np.load(tmp_path / "dense.npz") as z:
+        assert z.files == [key] and z[key].shape == load_fields(manifest)[0][key][0].shape
