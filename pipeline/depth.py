@@ -1,6 +1,6 @@
 """Depth map encodings as small specs: how stored values become metres along the ray.
 
-DReSS-D (REFERENCE.md §2): 8-bit JPEG, channel 0, metres = value * 0.2, 255 = no hit (sky);
+DReSS-D (docs/source-formats.md): 8-bit JPEG, channel 0, metres = value * 0.2, 255 = no hit (sky);
 JPEG ringing makes values near 255 noisy, so values >= 250 are treated as invalid, and the map
 is read at its own resolution (nearest-neighbour: no interpolation across depth edges).
 """

@@ -67,7 +67,7 @@ def check_depth_anything(path: str | Path) -> dict:
     named_v2 = "v2" in (str(cfg.get("_name_or_path", "")) + folder.name).lower()
     if named_v2 and layers and indices == list(range(layers - 3, layers + 1)):
         raise ModelError(f"{folder}: a Depth Anything V2 checkpoint with V1 backbone out_indices "
-                         f"{indices}; V2 uses {v2_out_indices(layers)} (REFERENCE.md §4). "
+                         f"{indices}; V2 uses {v2_out_indices(layers)} (docs/source-formats.md). "
                          "Fix config.json instead of building V2 from a default config")
     return cfg
 

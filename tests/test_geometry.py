@@ -1,4 +1,4 @@
-"""Conventions pinned against facts (REFERENCE.md, DATA_CONTRACT.md)."""
+"""Conventions pinned against facts (docs/source-formats.md, docs/data-format.md)."""
 
 import math
 
@@ -67,7 +67,7 @@ def test_mercator_round_trip_and_known_value():
 
 
 def test_vigor_label_formula_reference_example():
-    # Chicago corrected train line 1 (REFERENCE.md §1): positive deltas -71, -141.
+    # Chicago corrected train line 1 (docs/source-formats.md): positive deltas -71, -141.
     x, y = g.vigor_delta_to_camera_px(-71.0, -141.0)
     assert (x, y) == (320 + 141.0, 320 - 71.0)
     x, y = g.vigor_delta_to_camera_px(-71.0, -141.0, size=320)
@@ -93,7 +93,7 @@ def test_enu_sat_round_trip_and_north_up():
 def test_pose_convention_full_circle(yaw):
     c = np.array([4.0, -7.5])
     r, t = g.pose_from_camera(c, yaw)
-    # t = -R c, not -c (REFERENCE.md §5): the camera maps to the ground-frame origin.
+    # t = -R c, not -c (docs/source-formats.md): the camera maps to the ground-frame origin.
     np.testing.assert_allclose(r @ c + t, 0, atol=1e-12)
     # A point straight ahead of the camera (azimuth = yaw) lies on the ground frame's +y axis.
     ahead = c + 10 * np.array([math.sin(math.radians(yaw)), math.cos(math.radians(yaw))])

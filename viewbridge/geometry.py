@@ -21,14 +21,14 @@ import numpy as np
 WEB_MERCATOR_M_PER_PX_Z0 = 156543.03392804097  # metres per pixel at zoom 0, 256-px tiles, equator
 VIGOR_ZOOM = 20
 VIGOR_TILE_PX = 640
-# Metres per pixel of the 640-px VIGOR tiles (FG2, CCVPE and DenseFlow agree; REFERENCE.md §1).
+# Metres per pixel of the 640-px VIGOR tiles (FG2, CCVPE and DenseFlow agree; docs/source-formats.md).
 VIGOR_GSD = {
     "NewYork": 0.113248,
     "Seattle": 0.100817,
     "SanFrancisco": 0.118141,
     "Chicago": 0.111262,
 }
-# Grid step of VIGOR's tile centres in degrees (REFERENCE.md §1).
+# Grid step of VIGOR's tile centres in degrees (docs/source-formats.md).
 VIGOR_LAT_STEP = 0.00032807
 VIGOR_LON_STEP = {
     "NewYork": 0.00043301,

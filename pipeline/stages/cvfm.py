@@ -1,6 +1,6 @@
 """CVFM correspondence fields: every valid ground (depth) pixel -> its satellite pixel.
 
-Coordinates follow DATA_CONTRACT.md: the ground point of depth pixel (i, j) is the stored
+Coordinates follow docs/data-format.md: the ground point of depth pixel (i, j) is the stored
 panorama point ((j + 0.5) W / w, (i + 0.5) H / h); its satellite point is in the stored
 satellite crop. Stored as ``cvfm.npz`` (a standard npz, deflate level 1): ``sat_x_dpx`` and
 ``sat_y_dpx`` int16 (h, w) in tenths of a pixel (0.05 px rounding), zero where invalid, and

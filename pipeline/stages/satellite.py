@@ -16,7 +16,7 @@ class CropGeometry:
     scale: float  # crop px per tile px
     offset_x: float  # crop coordinates of the tile's left and top edges
     offset_y: float
-    cam_x: float  # camera position in the crop (DATA_CONTRACT.md coordinates)
+    cam_x: float  # camera position in the crop (docs/data-format.md coordinates)
     cam_y: float
     gsd: float
     size: int  # crop side (px)

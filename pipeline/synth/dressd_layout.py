@@ -1,4 +1,4 @@
-"""Write a synthetic world in DReSS-D's layout (Slice-Loc; REFERENCE.md §2).
+"""Write a synthetic world in DReSS-D's layout (Slice-Loc; docs/source-formats.md).
 
 Per camera: a 2048 x 1024 north-aligned panorama, its depth map at 1/4 resolution encoded as
 DReSS-D encodes it (8-bit JPEG, metres / 0.2, 255 = no hit; so quantisation and JPEG noise are

@@ -1,4 +1,4 @@
-"""Write a synthetic world in VIGOR's exact on-disk layout (REFERENCE.md §1).
+"""Write a synthetic world in VIGOR's exact on-disk layout (docs/source-formats.md).
 
 Per city: ``<City>/panorama/<panoid>,<lat>,<lon>,.jpg`` (2048 x 1024, north at the centre
 column), ``<City>/satellite/satellite_<lat>_<lon>.png`` (640 x 640, zoom 20, north up, on VIGOR's

@@ -1,7 +1,7 @@
 """Deformable attention in plain PyTorch (grid_sample; no compiled extension).
 
 Sampling locations are normalised image coordinates in [0, 1] with the origin at the top-left
-corner (DATA_CONTRACT.md), so ``grid_sample(align_corners=False)`` addresses them exactly. With
+corner (docs/data-format.md), so ``grid_sample(align_corners=False)`` addresses them exactly. With
 ``wrap_x`` the map is a panorama: x wraps around the seam, bilinear weights included.
 """
 
