@@ -105,3 +105,53 @@ def refuse_unsafe_key(key: str, where: str, refused: set[str], quarantine: list)
     quarantine.append(QuarantineRow(key, where, "unsafe_key", f"{where}: key {key!r} may hold only letters, "
                                                               "digits, '_' and '-' (webdataset splits keys at dots)"))
     return 1
+
+
+def collect_entries(city: str, label_lines, parse, quarantine: list, accept: set[str] | None = None,
+                    accepted: set[str] | None = None) -> tuple[dict, int]:
+    """A city's panoramas from its label files, and how many inputs they count.
+
+    ``label_lines``: ``(role, path, lines)`` in reading order, role ``train`` / ``test`` (same-area)
+    or ``all`` (the cross-area list). ``parse(line)`` -> ``(pano file, panoid, payload dict)`` or
+    ValueError. Bad lines, unsafe keys and a panorama listed twice become quarantine rows; with
+    ``accept``, keys and panorama names outside it are not inputs (matches go into ``accepted``).
+    Returns ``{panoid: {"pano", "source", "same_area"?, "cross_area"?, **payload}}``.
+    """
+    entries: dict[str, dict] = {}
+    refused: set[str] = set()
+    inputs = 0
+    for role, path, lines in label_lines:
+        seen: set[str] = set()
+        for lineno, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            where = f"{path}:{lineno}"
+            try:
+                pano, panoid, payload = parse(line)
+            except ValueError as err:
+                inputs += 1
+                quarantine.append(QuarantineRow(f"{city}:{line.split()[0]}", where, "bad_label_line",
+                                                f"{where}: {err}"))
+                continue
+            key = f"{city}_{panoid}"
+            if (counted := refuse_unsafe_key(key, where, refused, quarantine)) is not None:
+                inputs += counted
+                continue
+            if accept is not None:
+                if key not in accept and pano not in accept:
+                    continue
+                accepted.update({key, pano})
+            if panoid in seen or (role != "all" and entries.get(panoid, {}).get("same_area")):
+                inputs += 1
+                quarantine.append(QuarantineRow(key, where, "duplicate_key",
+                                                f"{where}: panorama {pano} is listed again"))
+                continue
+            seen.add(panoid)
+            if panoid not in entries:
+                inputs += 1
+                entries[panoid] = {"pano": pano, "source": where, **payload}
+            if role == "all":
+                entries[panoid]["cross_area"] = True
+            else:
+                entries[panoid]["same_area"] = role
+    return entries, inputs

@@ -12,6 +12,7 @@ corner box, camera pixel) is read by the shard task from ``tl_pos.txt``, not her
 
 from __future__ import annotations
 
+import functools
 import hashlib
 
 import fsspec
@@ -21,12 +22,12 @@ from pipeline.sources.common import (
     LayoutError,
     Source,
     SourceIndex,
+    collect_entries,
     file_names,
     join,
     missing_protocol_splits,
     protocol_roles,
     read_label_text,
-    refuse_unsafe_key,
 )
 
 CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
@@ -56,6 +57,11 @@ def _parse(line: str, city: str):
     return fields[0], parts, rands
 
 
+def _parse_entry(line: str, city: str) -> tuple[str, str, dict]:
+    pano, parts, rands = _parse(line, city)
+    return pano, parts[1], {"parts": parts, "rands": rands}
+
+
 def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
                 accept: set[str] | None = None) -> SourceIndex:
     """Build the source index of a DReSS-D root (full or partial).
@@ -78,8 +84,7 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
         present.append(city)
         panos = file_names(fs, join(base, city, "panorama"))
         sat_dirs = file_names(fs, join(base, city, "sat_img"))
-        entries: dict[str, dict] = {}
-        refused: set[str] = set()
+        label_lines = []
         for role, name in SPLIT_FILES.items():
             path = join(split_folder, f"{name}.txt")
             if not fs.isfile(path):
@@ -88,39 +93,10 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
             digest = hashlib.sha256(text.encode())
             fingerprint.update(path.encode() + digest.digest())
             label_files[path] = digest.hexdigest()
-            seen = set()
-            for lineno, line in enumerate(text.splitlines(), 1):
-                if not line.strip():
-                    continue
-                where = f"{path}:{lineno}"
-                try:
-                    pano, parts, rands = _parse(line, city)
-                except ValueError as err:
-                    inputs += 1
-                    quarantine.append(QuarantineRow(f"{city}:{line.split()[0]}", where, "bad_label_line",
-                                                    f"{where}: {err}"))
-                    continue
-                panoid = parts[1]
-                key = f"{city}_{panoid}"
-                if (counted := refuse_unsafe_key(key, where, refused, quarantine)) is not None:
-                    inputs += counted
-                    continue
-                if accept is not None and key not in accept and pano not in accept:
-                    continue
-                accepted.update({key, pano})
-                if panoid in seen or (role != "all" and entries.get(panoid, {}).get("same_area")):
-                    inputs += 1
-                    quarantine.append(QuarantineRow(key, where, "duplicate_key",
-                                                    f"{where}: panorama {pano} is listed again"))
-                    continue
-                seen.add(panoid)
-                if panoid not in entries:
-                    inputs += 1
-                    entries[panoid] = {"pano": pano, "parts": parts, "rands": rands, "source": where}
-                if role == "all":
-                    entries[panoid]["cross_area"] = True
-                else:
-                    entries[panoid]["same_area"] = role
+            label_lines.append((role, path, text.splitlines()))
+        entries, counted = collect_entries(city, label_lines, functools.partial(_parse_entry, city=city), quarantine,
+                                           accept, accepted)
+        inputs += counted
         for panoid, e in entries.items():
             key = f"{city}_{panoid}"
             sat_dir = join(base, city, "sat_img", panoid)

@@ -15,12 +15,12 @@ from pipeline.sources.common import (
     LayoutError,
     Source,
     SourceIndex,
+    collect_entries,
     file_names,
     join,
     missing_protocol_splits,
     protocol_roles,
     read_label_text,
-    refuse_unsafe_key,
 )
 from viewbridge import geometry
 
@@ -81,6 +81,11 @@ def parse_label_line(line: str):
     return pano, sats
 
 
+def _parse_entry(line: str) -> tuple[str, str, dict]:
+    pano, sat_list = parse_label_line(line)
+    return pano, pano.split(",")[0], {"sats": sat_list}
+
+
 def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                val_fraction: float = 0.2, split_seed: int = 0) -> SourceIndex:
     """Build the source index of a VIGOR root (full or partial download)."""
@@ -101,8 +106,7 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
         present.append(city)
         panos = file_names(fs, join(base, city, "panorama"))
         sats = file_names(fs, join(base, city, "satellite"))
-        entries: dict[str, dict] = {}
-        refused: set[str] = set()
+        label_lines = []
         for role in ("train", "test", "all"):
             if files[role] is None:
                 continue
@@ -110,38 +114,9 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
             digest = hashlib.sha256("\n".join(lines).encode())
             fingerprint.update(path.encode() + digest.digest())
             label_files[path] = digest.hexdigest()
-            seen_here: set[str] = set()
-            for lineno, line in enumerate(lines, 1):
-                if not line.strip():
-                    continue
-                where = f"{path}:{lineno}"
-                try:
-                    pano, sat_list = parse_label_line(line)
-                except ValueError as err:
-                    inputs += 1
-                    quarantine.append(QuarantineRow(f"{city}:{line.split()[0] if line.split() else ''}",
-                                                    where, "bad_label_line", f"{where}: {err}"))
-                    continue
-                panoid = pano.split(",")[0]
-                key = f"{city}_{panoid}"
-                if (counted := refuse_unsafe_key(key, where, refused, quarantine)) is not None:
-                    inputs += counted
-                    continue
-                if panoid in seen_here or (role != "all" and panoid in entries
-                                           and entries[panoid].get("same_area")):
-                    inputs += 1
-                    quarantine.append(QuarantineRow(key, where, "duplicate_key",
-                                                    f"{where}: panorama {pano} is listed again"))
-                    continue
-                seen_here.add(panoid)
-                entry = entries.get(panoid)
-                if entry is None:
-                    inputs += 1
-                    entry = entries[panoid] = {"pano": pano, "sats": sat_list, "source": where}
-                if role in ("train", "test"):
-                    entry["same_area"] = role
-                else:
-                    entry["cross_area"] = True
+            label_lines.append((role, path, lines))
+        entries, counted = collect_entries(city, label_lines, _parse_entry, quarantine)
+        inputs += counted
         for panoid, entry in entries.items():
             key = f"{city}_{panoid}"
             roles = protocol_roles(key, city, entry.get("same_area", ""), bool(entry.get("cross_area")),
