@@ -21,6 +21,7 @@ sat:
   codec: png            # png (lossless) | jpg
   jpeg_quality: 95
   png_level: 3
+  png_strategy: default   # zlib strategy: default | rle (faster, larger on aerial imagery) | filtered (BENCHMARKS.md)
 # Model stages (`--stages images,dinov2,height`). Each writes its own tar set aligned by key with
 # the images stage, so adding or recomputing one never touches the others.
 dinov2:

@@ -121,12 +121,23 @@ def jpeg_scale_for(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> int:
     return 1
 
 
-def encode(image: np.ndarray, codec: str, quality: int = 95, png_level: int = 3) -> bytes:
-    """Encode a BGR image as 'jpg' or 'png'; deterministic for the same pixels and settings."""
+PNG_STRATEGIES = {"default": cv2.IMWRITE_PNG_STRATEGY_DEFAULT, "rle": cv2.IMWRITE_PNG_STRATEGY_RLE,
+                  "filtered": cv2.IMWRITE_PNG_STRATEGY_FILTERED}
+
+
+def encode(image: np.ndarray, codec: str, quality: int = 95, png_level: int = 3,
+           png_strategy: str = "default") -> bytes:
+    """Encode a BGR image as 'jpg' or 'png'; deterministic for the same pixels and settings.
+
+    ``png_strategy``: zlib's strategy (``default``; ``rle`` is faster and, on aerial imagery, larger:
+    BENCHMARKS.md "Stored-image encoders")."""
     if codec == "jpg":
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
     elif codec == "png":
-        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, png_level])
+        if png_strategy not in PNG_STRATEGIES:
+            raise UserError(f"sat.png_strategy={png_strategy!r}: expected one of {', '.join(PNG_STRATEGIES)}")
+        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, png_level,
+                                               cv2.IMWRITE_PNG_STRATEGY, PNG_STRATEGIES[png_strategy]])
     else:
         raise UserError(f"unknown codec {codec!r} (expected 'jpg' or 'png')")
     if not ok:

@@ -77,7 +77,7 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
     return row, [
         ("pano.jpg", imageio.encode(pano, "jpg", pano_cfg["jpeg_quality"])),
         (f"sat.{codec}", imageio.encode(warp_crop(tile, crop), codec, sat_cfg["jpeg_quality"],
-                                        sat_cfg["png_level"])),
+                                        sat_cfg["png_level"], sat_cfg.get("png_strategy", "default"))),
     ]
 
 
