@@ -43,6 +43,19 @@ def measure_images(samples, config: dict, count: int) -> dict:
             "bytes": sum(sizes) / len(sizes) if sizes else None}
 
 
+def one_core(measure, config: dict) -> float:
+    """``measure(config)`` with torch on one thread: the per-sample cost on one core, which the
+    estimate divides among the workers (each runs its model on cores / workers threads)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return measure(config)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def preflight(source_index, config: dict, stages: tuple[str, ...], workers: int, measure: int = 8) -> dict:
     """The plan of a prepare job: samples per split, shards, what is missing, bytes and time."""
     samples = source_index.samples
@@ -67,7 +80,7 @@ def preflight(source_index, config: dict, stages: tuple[str, ...], workers: int,
             continue
         spec = model_stage(stage)
         nbytes, what = spec.stored_bytes(config)
-        seconds = spec.time_forward(config) if config[stage].get("weights") else None
+        seconds = one_core(spec.time_forward, config) if config[stage].get("weights") else None
         plan["stages"][stage] = {"bytes_per_sample": nbytes, "width": what, "seconds_per_sample": seconds}
     written = len(samples)
     plan["bytes_total"] = sum(shard_file_bytes(n * (s["bytes_per_sample"] or 0)) for s in plan["stages"].values()
