@@ -48,7 +48,8 @@ train:
   sat_jitter_m: 0.0        # > 0: centre the satellite grid up to this many metres from the crop centre (augmentation)
 stream:
   batch_size: 48           # the paper's batch (over all GPUs)
-  num_workers: 4
+  num_workers: 0            # cached features: one process per rank is fastest (118 MB batches; BENCHMARKS.md,
+                           # "Cached-feature bandwidth"); raise it for the online backbone, which decodes images
   decode_threads: 1
   dequantize: device       # int8 features: int8 + per-token scales to the device, multiplied there | cpu
   orientation: known       # known | unknown | 20 | 30
