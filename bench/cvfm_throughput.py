@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.worlds import dressd_world
 from pipeline.config import load_config
 from pipeline.depth import PRESETS, decode_depth
 from pipeline.jobs import prepare
 from pipeline.sources import read_source
 from pipeline.stages.cvfm import correspondence_field, depth_grid
-from pipeline.synth.dressd_layout import write_dressd_world
 from viewbridge import geometry
 
 
@@ -47,9 +47,7 @@ def main() -> None:
     ap.add_argument("--shard-size", type=int, default=500)
     args = ap.parse_args()
     work = Path(args.work or f"/tmp/vb-bench-cvfm-{args.pairs}")
-    world = work / "world"
-    if not (world / "_synth" / "truth.json").exists():
-        write_dressd_world(world, panoramas=args.pairs, seed=0, workers=2)
+    world = dressd_world(work / "world", args.pairs)
     config = load_config("cvfm")
     source = read_source("cvfm", str(world), config)
     depths = [decode_depth(Path(s.extra["depth"]).read_bytes(), s.extra["depth"], PRESETS["dressd"], (256, 512))

@@ -12,11 +12,11 @@ import shutil
 import time
 from pathlib import Path
 
+from bench.worlds import vigor_world
 from pipeline.config import load_config
 from pipeline.jobs import prepare
 from pipeline.sample_builder import build_members
 from pipeline.sources.vigor import read_vigor
-from pipeline.synth.vigor_layout import write_vigor_world
 
 
 def floor(samples, config) -> float:
@@ -40,9 +40,7 @@ def main() -> None:
     ap.add_argument("--shard-size", type=int, default=8)
     args = ap.parse_args()
     work = Path(args.work)
-    world = work / "world"
-    if not (world / "_synth" / "truth.json").exists():
-        write_vigor_world(world, panoramas=args.panoramas, seed=0, workers=2)
+    world = vigor_world(work / "world", args.panoramas)
     config = load_config("vigor", overrides=(f"shard_size={args.shard_size}",))
     source = read_vigor(str(world))
     samples = source.samples

@@ -27,12 +27,12 @@ import torch
 from transformers import Dinov2Config, Dinov2Model
 
 from bench.raw_baseline import raw_loader
+from bench.worlds import vigor_world
 from pipeline.codecs import decode_image_into, decode_member, image_shape
 from pipeline.config import load_config
 from pipeline.jobs import prepare
 from pipeline.sources.vigor import read_vigor
 from pipeline.stream import open_stream
-from pipeline.synth.vigor_layout import write_vigor_world
 
 BATCH = 16
 
@@ -98,11 +98,27 @@ def _decode_all(blobs: list[tuple[str, bytes]]) -> None:
             decode_member(ext, data)
 
 
-def _pinned_decode(core: int, blobs: list[tuple[str, bytes]], start, done) -> None:
+def _pinned(core: int, work, part, start, done) -> None:
     os.sched_setaffinity(0, [core])
     start.wait()
-    _decode_all(blobs)
+    work(part)
     done.put(time.perf_counter())
+
+
+def pinned_seconds(work, parts: list) -> float:
+    """Wall seconds for ``work(part)`` on every part at once, one forked process pinned per core
+    (the children inherit the parts, so nothing is copied to them)."""
+    ctx = multiprocessing.get_context("fork")
+    go, done = ctx.Barrier(len(parts) + 1), ctx.Queue()
+    procs = [ctx.Process(target=_pinned, args=(ALL_CORES[i], work, part, go, done)) for i, part in enumerate(parts)]
+    for proc in procs:
+        proc.start()
+    go.wait()
+    start = time.perf_counter()
+    end = max(done.get() for _ in procs)
+    for proc in procs:
+        proc.join()
+    return end - start
 
 
 def floor(shard_dirs: list[Path], exts: tuple[str, ...], cores: int = 1) -> float:
@@ -126,17 +142,7 @@ def floor(shard_dirs: list[Path], exts: tuple[str, ...], cores: int = 1) -> floa
         value = len(samples) / (time.perf_counter() - start)
         os.sched_setaffinity(0, ALL_CORES)
         return value
-    ctx = multiprocessing.get_context("fork")  # the children inherit the blobs
-    go, done = ctx.Barrier(cores + 1), ctx.Queue()
-    procs = [ctx.Process(target=_pinned_decode, args=(ALL_CORES[i], parts[i], go, done)) for i in range(cores)]
-    for proc in procs:
-        proc.start()
-    go.wait()
-    start = time.perf_counter()
-    end = max(done.get() for _ in procs)
-    for proc in procs:
-        proc.join()
-    return len(samples) / (end - start)
+    return len(samples) / pinned_seconds(_decode_all, parts)
 
 
 def main() -> None:
@@ -146,9 +152,7 @@ def main() -> None:
     ap.add_argument("--mds-python", default=None)
     args = ap.parse_args()
     work = Path(args.work)
-    world = work / "world"
-    if not (world / "_synth" / "truth.json").exists():
-        write_vigor_world(world, panoramas=args.panoramas, seed=0, workers=2)
+    world = vigor_world(work / "world", args.panoramas)
     model_dir = work / "dinov2-wide"
     if not model_dir.exists():
         torch.manual_seed(0)
