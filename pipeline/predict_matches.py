@@ -179,14 +179,16 @@ def predict(manifest_url: str, checkpoint: str, opts: PredictOptions, progress: 
             if depth_model is not None:
                 images = [np.ascontiguousarray(batch["pano"][i].numpy()[..., ::-1]) for i in chosen]
                 depth_out = dict(zip(chosen, inverse_depth(depth_model, images, device, "float32"), strict=True))
+            ranked = max(opts.n_matches, opts.scale_matches if dense is not None else 0)
             for i in chosen:
                 key = batch["key"][i]
                 m = plan.meta[key]
-                rows += sparse_rows(key, probs[i], heights[i], model_cfg, m, opts)
+                top = matches.top_matches(probs[i], ranked, opts.policy)  # best first: a prefix is the top-k
+                rows += sparse_rows(key, [a[:opts.n_matches] for a in top], heights[i], model_cfg, m)
                 if dense is not None:
                     raw = given_depth[key] if given_depth is not None else depth_out[i]
-                    dense[key], scale = dense_prediction(raw, probs[i], heights[i], r_all[i], t_all[i], model_cfg,
-                                                         m, opts, plan.convention)
+                    dense[key], scale = dense_prediction(raw, [a[:opts.scale_matches] for a in top], heights[i],
+                                                         r_all[i], t_all[i], model_cfg, m, opts, plan.convention)
                     scales.append(scale)
                 bar.update(1)
     summary = {"pairs": len(wanted), "rows": len(rows), "policy": opts.policy, "ransac": opts.ransac,
@@ -205,9 +207,9 @@ def online_tokens(backbone, tensors: dict, cfg: dict) -> dict:
     return out
 
 
-def sparse_rows(key: str, probs: np.ndarray, heights: np.ndarray, cfg: ModelConfig, meta: dict,
-                opts: PredictOptions) -> list[dict]:
-    ground, sat_cell, score = matches.top_matches(probs, opts.n_matches, opts.policy)
+def sparse_rows(key: str, top: list[np.ndarray], heights: np.ndarray, cfg: ModelConfig, meta: dict) -> list[dict]:
+    """The Parquet rows of one pair's ranked matches ``top`` = (ground cells, satellite cells, scores)."""
+    ground, sat_cell, score = top
     grd_xy, sat_xy = matches.pixel_pairs(ground, sat_cell, heights, cfg.bev_n, cfg.extent_m,
                                          (meta["pano_width"], meta["pano_height"]), meta["sat_size"], meta["gsd"])
     return [{"key": key, "rank": k, "grd_x": float(g[0]), "grd_y": float(g[1]), "sat_x": float(s[0]),
@@ -215,13 +217,14 @@ def sparse_rows(key: str, probs: np.ndarray, heights: np.ndarray, cfg: ModelConf
             for k, (g, s, v) in enumerate(zip(grd_xy, sat_xy, score, strict=True))]
 
 
-def dense_prediction(raw_depth: np.ndarray, probs: np.ndarray, heights: np.ndarray, r: np.ndarray, t: np.ndarray,
+def dense_prediction(raw_depth: np.ndarray, top: list[np.ndarray], heights: np.ndarray, r: np.ndarray, t: np.ndarray,
                      cfg: ModelConfig, meta: dict, opts: PredictOptions, convention: str) -> tuple[np.ndarray, float]:
-    """(h, w, 2) field of one pair and the fitted depth scale (metres per unit)."""
+    """(h, w, 2) field of one pair and the depth scale (metres per unit) fitted to its ranked
+    matches ``top`` (the top-30)."""
     pano_wh = (meta["pano_width"], meta["pano_height"])
     grid_hw = (meta["depth_height"], meta["depth_width"])
     depth_rel = dense_matching.relative_depth(on_depth_grid(raw_depth, grid_hw), convention)
-    ground, sat_cell, _ = matches.top_matches(probs, opts.scale_matches, opts.policy)
+    ground, sat_cell, _ = top
     grd_xy, _ = matches.pixel_pairs(ground, sat_cell, heights, cfg.bev_n, cfg.extent_m, pano_wh,
                                     meta["sat_size"], meta["gsd"])
     points = matches.lifted_ground_points(ground, heights, cfg.bev_n, cfg.extent_m)
