@@ -61,10 +61,10 @@ def load_predictions(path: str) -> dict:
     return out
 
 
-def load_dense(path: str) -> dict:
-    """key -> predicted field (h, w, 2) from an .npz with one array per key."""
+def load_dense(path: str, dtype=np.float64) -> dict:
+    """key -> array from an .npz with one array per key (predicted fields, depth-model outputs)."""
     with fsspec.open(path, "rb") as f, np.load(io.BytesIO(f.read()), allow_pickle=False) as z:
-        return {k: z[k].astype(np.float64) for k in z.files}
+        return {k: z[k].astype(dtype) for k in z.files}
 
 
 def labelled(spec: str) -> tuple[str, str]:

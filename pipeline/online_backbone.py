@@ -12,6 +12,13 @@ from pipeline import models
 from pipeline.stages import features
 
 
+def image_tokens(model, images: dict, cfg: dict) -> dict:
+    """``grd_dino`` / ``sat_dino`` tokens of uint8 RGB ``pano`` / ``sat`` batches already on the model's
+    device, at ``cfg``'s ``pano_input`` / ``sat_input`` sizes and ``normalize`` setting."""
+    return {member: features.token_map(model, features.tensor_input(images[view], cfg[size], cfg["normalize"]))
+            for view, member, size in (("pano", "grd_dino", "pano_input"), ("sat", "sat_dino", "sat_input"))}
+
+
 class OnlineFeatures:
     """Wraps a stream of image batches; yields them with ``grd_dino`` / ``sat_dino`` added.
 
@@ -29,11 +36,9 @@ class OnlineFeatures:
     def __iter__(self):
         for batch in self.loader:
             batch = dict(batch)
+            images = {view: batch.pop(view).to(self.device) for view in ("pano", "sat")}
             with torch.no_grad():
-                for view, member, size in (("pano", "grd_dino", self.cfg["pano_input"]),
-                                           ("sat", "sat_dino", self.cfg["sat_input"])):
-                    pixels = features.tensor_input(batch.pop(view).to(self.device), size, self.cfg["normalize"])
-                    batch[member] = features.token_map(self.model, pixels)
+                batch.update(image_tokens(self.model, images, self.cfg))
             yield batch
 
     def __len__(self) -> int:

@@ -11,11 +11,9 @@ model's solver as in evaluation: north-aligned pairs are given their heading whe
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 
 import cv2
-import fsspec
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -25,8 +23,8 @@ from tqdm import tqdm
 from pipeline import models
 from pipeline.atomic import atomic_write
 from pipeline.dataset import Dataset, open_dataset
-from pipeline.evaluate_matches import COLUMNS
-from pipeline.stages import features
+from pipeline.evaluate_matches import COLUMNS, load_dense
+from pipeline.online_backbone import image_tokens
 from pipeline.stages.height import inverse_depth
 from pipeline.stream import open_stream
 from pipeline.training import token_width
@@ -133,11 +131,6 @@ def check_depth_source(opts: PredictOptions, has_images: bool) -> str:
     return convention
 
 
-def load_ground_depth(path: str) -> dict[str, np.ndarray]:
-    with fsspec.open(path, "rb") as f, np.load(io.BytesIO(f.read()), allow_pickle=False) as z:
-        return {k: z[k].astype(np.float32) for k in z.files}
-
-
 def on_depth_grid(values: np.ndarray, grid_hw: tuple[int, int]) -> np.ndarray:
     """A depth model's output over the whole stored panorama, averaged onto the pair's depth grid."""
     values = np.asarray(values, np.float32)
@@ -154,7 +147,7 @@ def predict(manifest_url: str, checkpoint: str, opts: PredictOptions, progress: 
     model, model_cfg = load_model(checkpoint, device)
     plan = check_inputs(manifest_url, model_cfg, opts)
     wanted = set(plan.keys)
-    given_depth = load_ground_depth(opts.ground_depth) if opts.ground_depth else None
+    given_depth = load_dense(opts.ground_depth, np.float32) if opts.ground_depth else None
     if given_depth is not None and (absent := sorted(wanted - set(given_depth))):
         raise PredictionError(f"{opts.ground_depth}: no ground depth for {len(absent)} pair(s), e.g. {absent[0]}")
     depth_model = models.load_depth_anything(opts.depth_model, device, "float32") if opts.depth_model else None
@@ -170,7 +163,7 @@ def predict(manifest_url: str, checkpoint: str, opts: PredictOptions, progress: 
                 continue
             tensors = batch_to({k: v for k, v in batch.items() if torch.is_tensor(v)}, device)
             if backbone is not None:
-                tensors.update(online_tokens(backbone, tensors, plan.backbone))
+                tensors.update(image_tokens(backbone, tensors, plan.backbone))
             out = model(tensors["grd_dino"], tensors["sat_dino"], tensors["gsd"], tensors["sat_size"],
                         use_ransac=opts.ransac, generator=generator, known_yaw=tensors["yaw"])
             probs, heights = out["probs"].float().cpu().numpy(), out["grd_height"].float().cpu().numpy()
@@ -197,14 +190,6 @@ def predict(manifest_url: str, checkpoint: str, opts: PredictOptions, progress: 
         summary.update(convention=plan.convention, median_scale=float(np.nanmedian(scales)) if scales else None,
                        dense_predictions=int(sum(np.isfinite(f).all(-1).sum() for f in dense.values())))
     return rows, dense, summary
-
-
-def online_tokens(backbone, tensors: dict, cfg: dict) -> dict:
-    """DINOv2 tokens of the streamed images at the dataset's configured inputs (FG2's sizes by default)."""
-    out = {}
-    for view, member, size in (("pano", "grd_dino", cfg["pano_input"]), ("sat", "sat_dino", cfg["sat_input"])):
-        out[member] = features.token_map(backbone, features.tensor_input(tensors[view], size, cfg["normalize"]))
-    return out
 
 
 def sparse_rows(key: str, top: list[np.ndarray], heights: np.ndarray, cfg: ModelConfig, meta: dict) -> list[dict]:
