@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from bench.worlds import vigor_world
-from pipeline.codecs import decode_member
+from pipeline.members import decode_member
 from pipeline.config import load_config
 from pipeline.jobs import prepare
 from pipeline.sources.vigor import read_vigor

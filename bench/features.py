@@ -23,7 +23,7 @@ import torch
 from transformers import Dinov2Config, Dinov2Model
 
 from pipeline import models
-from pipeline.model_stages.task import npy_bytes
+from pipeline.members import encode_member
 from pipeline.stages import features
 from pipeline.synth.vigor_layout import write_vigor_world
 
@@ -72,7 +72,7 @@ def main() -> None:
         return g[0], s[0]
 
     grd, sat = online()
-    grd_npy, sat_npy = npy_bytes(grd.astype(np.float16)), npy_bytes(sat.astype(np.float16))
+    grd_npy, sat_npy = (encode_member("npy", a.astype(np.float16)) for a in (grd, sat))
 
     def cached():
         return (np.load(io.BytesIO(grd_npy), allow_pickle=False).astype(np.float32),

@@ -28,7 +28,7 @@ from transformers import Dinov2Config, Dinov2Model
 
 from bench.raw_baseline import raw_loader
 from bench.worlds import vigor_world
-from pipeline.codecs import decode_image_into, decode_member, image_shape
+from pipeline.members import decode_image_into, decode_member, image_shape
 from pipeline.config import load_config
 from pipeline.jobs import prepare
 from pipeline.sources.vigor import read_vigor

@@ -35,7 +35,7 @@ PRESETS = {
 
 def decode_depth(data: bytes, name: str, spec: DepthSpec, expected_hw: tuple[int, int]) -> np.ndarray:
     """Range in metres (float32) with NaN where there is no hit; raises BadInput."""
-    from pipeline.imageio import decode
+    from pipeline.source_images import decode
 
     if spec.name == "npy_m":
         import io

@@ -10,8 +10,8 @@ import fsspec
 import numpy as np
 import pyarrow.compute as pc
 
-from pipeline.codecs import decode_member
 from pipeline.manifest import load_manifest, shard_url, table_url
+from pipeline.members import decode_member
 from pipeline.remote import read_parquet
 from pipeline.shards import iter_samples
 from viewbridge import geometry

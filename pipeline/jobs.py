@@ -24,11 +24,12 @@ from pipeline import manifest as manifest_mod
 from pipeline import models
 from pipeline.atomic import atomic_write
 from pipeline.config import config_hash, stage_hash
+from pipeline.members import encode_member
 from pipeline.model_stages import STAGES, model_stage
 from pipeline.model_stages.task import build_model_shard
 from pipeline.output_guard import check_not_foreign, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
-from pipeline.sample_builder import BUILDERS, quarantine_from, sample_json
+from pipeline.sample_builder import BUILDERS, quarantine_from
 from pipeline.shards import read_json_object, write_json_atomic, write_tar
 
 IMAGES = "images"
@@ -93,7 +94,7 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
             quarantine.append({**quarantine_from(sample, BadInput("sample_error", detail)).__dict__, "stage": IMAGES})
             continue
         row["shard"] = url
-        meta = sample_json(row)
+        meta = encode_member("json", row)
         members.append((f"{sample.key}.json", meta))
         bytes_by_member["json"] += len(meta)
         for ext, data in sample_members:

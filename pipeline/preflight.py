@@ -12,9 +12,10 @@ import time
 from collections import Counter
 
 from pipeline.jobs import plan_shards
+from pipeline.members import encode_member
 from pipeline.model_stages import model_stage
 from pipeline.records import SPLIT_NAMES, BadInput
-from pipeline.sample_builder import BUILDERS, sample_json
+from pipeline.sample_builder import BUILDERS
 from pipeline.shards import tar_bytes
 
 
@@ -36,7 +37,7 @@ def measure_images(samples, config: dict, count: int) -> dict:
             failed[err.reason] += 1
             continue
         seconds.append(time.perf_counter() - start)
-        sizes.append(tar_bytes([len(sample_json({**row, "shard": "shards/images/" + "x" * 60}))]
+        sizes.append(tar_bytes([len(encode_member("json", {**row, "shard": "shards/images/" + "x" * 60}))]
                                + [len(data) for _, data in members]))
     return {"measured": len(seconds), "failed": dict(failed),
             "seconds": sum(seconds) / len(seconds) if seconds else None,

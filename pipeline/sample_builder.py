@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import json
-
 import fsspec
 
-from pipeline import imageio
+from pipeline import source_images
 from pipeline.depth import PRESETS, decode_depth
+from pipeline.members import encode_member
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.stages import cvfm
 from pipeline.stages.panorama import align_panorama, residual_yaw
@@ -44,15 +43,15 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
     dst_hw = (pano_cfg["height"], pano_cfg["width"])
     pano_bytes, tile_bytes = read_bytes(sample.pano_path), read_bytes(sample.sat_path)
     if with_images:
-        pano = imageio.decode(pano_bytes, sample.pano_path, src_pano_hw,
-                              imageio.jpeg_scale_for(src_pano_hw, dst_hw))
+        pano = source_images.decode(pano_bytes, sample.pano_path, src_pano_hw,
+                                    source_images.jpeg_scale_for(src_pano_hw, dst_hw))
         pano, yaw = align_panorama(pano, sample.yaw, dst_hw)
-        tile = imageio.decode(tile_bytes, sample.sat_path, src_sat_hw)
+        tile = source_images.decode(tile_bytes, sample.sat_path, src_sat_hw)
         tile_hw = tile.shape[:2]
     else:
-        imageio.header_size(pano_bytes, sample.pano_path, src_pano_hw)
+        source_images.header_size(pano_bytes, sample.pano_path, src_pano_hw)
         yaw = residual_yaw(sample.yaw, src_pano_hw[1])
-        tile_hw = imageio.header_size(tile_bytes, sample.sat_path, src_sat_hw)
+        tile_hw = source_images.header_size(tile_bytes, sample.sat_path, src_sat_hw)
     cam_src, src_gsd = satellite_geometry(sample, tile_hw)
     shift = split_shift(sample, sat_cfg)
     crop = crop_geometry(tile_hw[1], src_gsd, cam_src, sat_cfg["size"], sat_cfg["gsd"], shift)
@@ -75,9 +74,8 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
         return row, []
     codec = sat_cfg["codec"]
     return row, [
-        ("pano.jpg", imageio.encode(pano, "jpg", pano_cfg["jpeg_quality"])),
-        (f"sat.{codec}", imageio.encode(warp_crop(tile, crop), codec, sat_cfg["jpeg_quality"],
-                                        sat_cfg["png_level"], sat_cfg.get("png_strategy", "default"))),
+        ("pano.jpg", encode_member("pano.jpg", pano, pano_cfg)),
+        (f"sat.{codec}", encode_member(f"sat.{codec}", warp_crop(tile, crop), sat_cfg)),
     ]
 
 
@@ -122,10 +120,6 @@ def satellite_geometry(sample: Sample, tile_hw: tuple[int, int]) -> tuple[tuple[
     return (float(cam[0]), float(cam[1])), (gx + gy) / 2
 
 
-def sample_json(row: dict) -> bytes:
-    return json.dumps(row, sort_keys=True).encode()
-
-
 def quarantine_from(sample: Sample, err: BadInput) -> QuarantineRow:
     return QuarantineRow(sample.key, err.detail.split(": ", 1)[0], err.reason, err.detail)
 
@@ -146,7 +140,7 @@ def build_cvfm_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[s
                                          f"(min_valid_fraction {config['min_valid_fraction']})")
     row.update(stats, depth_height=depth.shape[0], depth_width=depth.shape[1],
                max_distance_m=float(config["max_distance_m"]), valid_distance=config["valid_distance"])
-    return row, [*members, ("cvfm.npz", cvfm.encode_field(sx, sy, valid))]
+    return row, [*members, ("cvfm.npz", encode_member("cvfm.npz", cvfm.field_arrays(sx, sy, valid)))]
 
 
 BUILDERS = {"vigor": build_members, "dressd": build_members, "cvfm": build_cvfm_members}

@@ -28,9 +28,9 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from pipeline.buffer_pool import BufferPool
-from pipeline.codecs import MemberError, decode_image_into, decode_member, image_shape
 from pipeline.dataset import Dataset
 from pipeline.manifest import load_manifest, shard_url
+from pipeline.members import MemberError, decode_image_into, decode_member, image_shape
 from pipeline.model_stages import stream_members
 from pipeline.remote import LocalVerifier, ShardCache, check_inside, check_relative_url, fetch_verified, is_local
 from pipeline.shards import iter_samples

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 
 from tqdm import tqdm
 
-from pipeline.codecs import MemberError, decode_member
 from pipeline.manifest import load_manifest, shard_url, table_url
+from pipeline.members import MemberError, decode_member
 from pipeline.remote import UnsafeManifestError, check_inside, read_parquet, read_url
 from pipeline.shards import iter_samples
 

@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.codecs import decode_member
+from pipeline.members import decode_member
 from pipeline.shards import iter_samples
 from pipeline.stages.cvfm import correspondence_field, decode_field, depth_grid
 from tests.conftest import run_source

@@ -10,7 +10,7 @@ import pytest
 import torch
 from transformers import AutoModel
 
-from pipeline.codecs import decode_member
+from pipeline.members import decode_member
 from pipeline.models import ModelError, check_depth_anything
 from pipeline.shards import iter_samples
 from pipeline.stages import features

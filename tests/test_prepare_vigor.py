@@ -7,8 +7,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.codecs import decode_member
 from pipeline.manifest import load_manifest
+from pipeline.members import decode_member
 from pipeline.shards import iter_samples
 from pipeline.synth.world import WorldFrame
 from pipeline.verify import verify

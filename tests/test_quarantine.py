@@ -147,13 +147,13 @@ def test_enormous_header_is_refused_before_decoding_in_bounded_memory(vigor_worl
     png = tmp_path / "huge.png"
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b""))
     probe = ("import resource, sys\n"
-             "from pipeline import imageio\n"
+             "from pipeline import source_images\n"
              "from pipeline.records import BadInput\n"
              "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
              "data = open(sys.argv[1], 'rb').read()\n"
              "for expected in ((640, 640), None):\n"
              "    try:\n"
-             "        imageio.decode(data, sys.argv[1], expected)\n"
+             "        source_images.decode(data, sys.argv[1], expected)\n"
              "    except BadInput as err:\n"
              "        print(err.reason, err.detail)\n"
              "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024, 'MB')\n")

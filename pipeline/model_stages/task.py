@@ -8,23 +8,15 @@ is left out of that stage's tar and listed in the marker's ``missing_keys``.
 
 from __future__ import annotations
 
-import io
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from pipeline import models
-from pipeline.codecs import decode_member
 from pipeline.config import config_hash
+from pipeline.members import decode_member, encode_member
 from pipeline.shards import iter_samples, write_json_atomic, write_tar
-
-
-def npy_bytes(array: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, array, allow_pickle=False)
-    return buf.getvalue()
 
 
 def configure_torch(config: dict, workers: int) -> tuple[str, str]:
@@ -74,7 +66,7 @@ def build_model_shard(name: str, group: str, stage: str, config: dict, out: str,
                                "detail": f"{images_url}: {stage} produced non-finite values for {key}"})
             continue
         for ext, array in arrays.items():
-            data = npy_bytes(array)
+            data = encode_member(ext, array)
             members.append((f"{key}.{ext}", data))
             sizes[ext] = sizes.get(ext, 0) + len(data)
     url = f"shards/{stage}/{group}/{name}.tar"

@@ -10,8 +10,6 @@ satellite crop. Stored as ``cvfm.npz`` (a standard npz, deflate level 1): ``sat_
 from __future__ import annotations
 
 import functools
-import io
-import zipfile
 
 import numpy as np
 
@@ -21,7 +19,6 @@ from viewbridge.errors import UserError
 DECI = 10.0
 HIST_BIN_M = 5.0
 HIST_EDGES_M = (0, 5, 10, 15, 20, 25, 30)
-NPZ_DEFLATE_LEVEL = 1  # 4x smaller than stored, 2x faster than numpy's default level
 
 
 def depth_grid(h: int, w: int, pano_wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -65,16 +62,11 @@ def correspondence_field(range_m: np.ndarray, pano_wh: tuple[int, int], cam_xy: 
     return sx, sy, dist, valid
 
 
-def encode_field(sx: np.ndarray, sy: np.ndarray, valid: np.ndarray) -> bytes:
-    """The ``cvfm.npz`` bytes of a field (readable with ``np.load``)."""
+def field_arrays(sx: np.ndarray, sy: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
+    """The arrays of a field's ``cvfm.npz`` member, in their stored order (decipixels, 0 where invalid)."""
     planes = {f"sat_{axis}_dpx": np.rint(np.where(valid, v, 0) * DECI).astype(np.int16)
               for axis, v in (("x", sx), ("y", sy))}
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=NPZ_DEFLATE_LEVEL) as npz:
-        for name, array in (*planes.items(), ("valid", valid.astype(np.uint8))):
-            with npz.open(f"{name}.npy", "w") as member:
-                np.lib.format.write_array(member, array, allow_pickle=False)
-    return buf.getvalue()
+    return {**planes, "valid": valid.astype(np.uint8)}
 
 
 def decode_field(arrays: dict) -> tuple[np.ndarray, np.ndarray]:

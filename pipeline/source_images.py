@@ -1,4 +1,5 @@
-"""Decoding and encoding images, with bad input turned into :class:`BadInput` (never silent).
+"""The dataset's own image files (panoramas, satellite tiles, depth maps) -> arrays, with bad input
+turned into :class:`BadInput` (never silent). Stored members are written by pipeline/members/.
 
 OpenCV returns an image for a truncated JPEG (the missing part grey) and only prints a warning;
 so truncation is detected from the bytes: a JPEG must end with the EOI marker and a PNG with
@@ -10,11 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from pipeline.members.headers import JPEG_EOI, JPEG_SOI, PNG_IEND, PNG_SIGNATURE, image_size
 from pipeline.records import BadInput
-from viewbridge.errors import UserError
-
-JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
-PNG_SIG, PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
 
 REDUCED_FLAGS = (cv2.IMREAD_REDUCED_COLOR_2, cv2.IMREAD_REDUCED_COLOR_4, cv2.IMREAD_REDUCED_COLOR_8)
 cv2.setNumThreads(1)  # one decode per worker process; parallelism comes from Dask
@@ -28,7 +26,7 @@ def check_complete(data: bytes, name: str) -> None:
         if not data.rstrip(b"\x00").endswith(JPEG_EOI):
             raise BadInput("truncated_file", f"{name}: JPEG has no end-of-image marker "
                                              f"(truncated at {len(data)} bytes)")
-    elif data.startswith(PNG_SIG):
+    elif data.startswith(PNG_SIGNATURE):
         if not data.endswith(PNG_IEND):
             raise BadInput("truncated_file", f"{name}: PNG has no IEND chunk "
                                              f"(truncated at {len(data)} bytes)")
@@ -48,16 +46,7 @@ def decode(data: bytes, name: str, expected_hw: tuple[int, int] | None = None,
     size than ``expected_hw`` (or more than MAX_PIXELS without one) is ``bad_size``, so a lying or
     enormous header costs neither the decoder's memory nor a failed job.
     """
-    if expected_hw is not None:
-        header_size(data, name, expected_hw)
-    else:
-        check_complete(data, name)
-        hw = _png_size(data) if data.startswith(PNG_SIG) else _jpeg_size(data)
-        if hw is None:
-            raise BadInput("decode_error", f"{name}: no image size in the file header")
-        if hw[0] * hw[1] > MAX_PIXELS:
-            raise BadInput("bad_size", f"{name}: header declares {hw[1]} x {hw[0]} px, more than the "
-                                       f"{MAX_PIXELS} pixels allowed")
+    header_size(data, name, expected_hw)
     if flags is None:
         flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                  8: cv2.IMREAD_REDUCED_COLOR_8}[reduce if data.startswith(JPEG_SOI) else 1]
@@ -77,40 +66,21 @@ def decode(data: bytes, name: str, expected_hw: tuple[int, int] | None = None,
     return image
 
 
-def header_size(data: bytes, name: str, expected_hw: tuple[int, int]) -> tuple[int, int]:
+def header_size(data: bytes, name: str, expected_hw: tuple[int, int] | None) -> tuple[int, int]:
     """(height, width) of a complete JPEG or PNG read from its header, without decoding the pixels;
-    raises BadInput for incomplete files, unreadable headers and sizes other than ``expected_hw``."""
+    raises BadInput for incomplete files, unreadable headers and sizes other than ``expected_hw``
+    (without one, more than MAX_PIXELS)."""
     check_complete(data, name)
-    hw = _png_size(data) if data.startswith(PNG_SIG) else _jpeg_size(data)
+    hw = image_size(data)
     if hw is None:
         raise BadInput("decode_error", f"{name}: no image size in the file header")
-    if hw != tuple(expected_hw):
+    if expected_hw is None and hw[0] * hw[1] > MAX_PIXELS:
+        raise BadInput("bad_size", f"{name}: header declares {hw[1]} x {hw[0]} px, more than the "
+                                   f"{MAX_PIXELS} pixels allowed")
+    if expected_hw is not None and hw != tuple(expected_hw):
         raise BadInput("bad_size", f"{name}: image is {hw[1]} x {hw[0]} px, "
                                    f"expected {expected_hw[1]} x {expected_hw[0]}")
     return hw
-
-
-def _png_size(data: bytes) -> tuple[int, int] | None:
-    if data[12:16] != b"IHDR":
-        return None
-    return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
-
-
-JPEG_FRAME_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """Walk the JPEG marker segments to the start-of-frame; None if there is none."""
-    pos = 2
-    while pos + 9 <= len(data) and data[pos] == 0xFF:
-        marker = data[pos + 1]
-        if marker == 0xFF:  # fill byte
-            pos += 1
-            continue
-        if marker in JPEG_FRAME_MARKERS:
-            return int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big")
-        pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
-    return None
 
 
 def jpeg_scale_for(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> int:
@@ -119,27 +89,3 @@ def jpeg_scale_for(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> int:
         if src_hw[0] // r >= dst_hw[0] and src_hw[1] // r >= dst_hw[1]:
             return r
     return 1
-
-
-PNG_STRATEGIES = {"default": cv2.IMWRITE_PNG_STRATEGY_DEFAULT, "rle": cv2.IMWRITE_PNG_STRATEGY_RLE,
-                  "filtered": cv2.IMWRITE_PNG_STRATEGY_FILTERED}
-
-
-def encode(image: np.ndarray, codec: str, quality: int = 95, png_level: int = 3,
-           png_strategy: str = "default") -> bytes:
-    """Encode a BGR image as 'jpg' or 'png'; deterministic for the same pixels and settings.
-
-    ``png_strategy``: zlib's strategy (``default``; ``rle`` is faster and, on aerial imagery, larger:
-    BENCHMARKS.md "Stored-image encoders")."""
-    if codec == "jpg":
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    elif codec == "png":
-        if png_strategy not in PNG_STRATEGIES:
-            raise UserError(f"sat.png_strategy={png_strategy!r}: expected one of {', '.join(PNG_STRATEGIES)}")
-        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, png_level,
-                                               cv2.IMWRITE_PNG_STRATEGY, PNG_STRATEGIES[png_strategy]])
-    else:
-        raise UserError(f"unknown codec {codec!r} (expected 'jpg' or 'png')")
-    if not ok:
-        raise RuntimeError(f"OpenCV failed to encode a {image.shape} image as {codec}")
-    return buf.tobytes()

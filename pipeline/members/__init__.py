@@ -1,0 +1,60 @@
+"""Shard members: one table from a member's extension to how it is read and written.
+
+A member's name is ``<field>.<ext>`` (``pano.jpg``, ``grd_dino.npy``, ``cvfm.npz``); its last
+extension picks the format. The read side is :mod:`pipeline.members.read`, the write side
+:mod:`pipeline.members.write`, image headers :mod:`pipeline.members.headers`. A new member format
+is one row of ``FORMATS`` (docs/architecture.md, "Add a member format").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+from pipeline.members import read, write
+from pipeline.members.read import MemberError, decode_image_into, image_shape
+
+__all__ = ["FORMATS", "MemberError", "MemberFormat", "decode_image_into", "decode_member", "encode_member",
+           "image_shape"]
+
+
+@dataclass(frozen=True)
+class MemberFormat:
+    """How one member format is decoded (``(ext, data, rgb)`` -> value) and encoded
+    (``(value, settings)`` -> bytes)."""
+
+    decode: Callable[[str, bytes, bool], object]
+    encode: Callable[[object, Mapping], bytes]
+
+
+JPEG = MemberFormat(read.decode_image, write.encode_jpeg)
+FORMATS: dict[str, MemberFormat] = {
+    "json": MemberFormat(read.decode_json, write.encode_json),
+    "jpg": JPEG,
+    "jpeg": JPEG,
+    "png": MemberFormat(read.decode_image, write.encode_png),
+    "npy": MemberFormat(read.decode_npy, write.encode_npy),
+    "npz": MemberFormat(read.decode_npz, write.encode_npz),
+}
+PICKLES = ("pickle", "pkl", "pyd", "pth")  # refused by name: nothing in a shard is ever unpickled
+
+
+def member_format(ext: str) -> MemberFormat:
+    """The format of a member named ``<field>.<ext>`` (or of a bare extension)."""
+    last = ext.rsplit(".", 1)[-1]
+    if last in FORMATS:
+        return FORMATS[last]
+    if last in PICKLES:
+        raise MemberError(f"member .{ext} is a pickle; pickled members are refused")
+    raise MemberError(f"member .{ext} has an unknown extension (known: {', '.join(FORMATS)})")
+
+
+def decode_member(ext: str, data: bytes, rgb: bool = False):
+    """JSON -> dict, jpg/png -> uint8 HWC array (BGR, or RGB with ``rgb``), npy -> array (read-only,
+    over ``data``), npz -> dict of arrays."""
+    return member_format(ext).decode(ext, data, rgb)
+
+
+def encode_member(ext: str, value, settings: Mapping = write.NO_SETTINGS) -> bytes:
+    """The bytes of member ``ext`` holding ``value``; ``settings``: the config section that stores it."""
+    return member_format(ext).encode(value, settings)
