@@ -11,10 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import fsspec
 import numpy as np
 
-from pipeline.sources.vigor import CITIES, LABEL_FILES, LayoutError, label_folder, parse_label_line, read_label_file
+from pipeline.sources.vigor import CITIES, LABEL_FILES, open_root, parse_label_line, read_label_file
 from viewbridge import geometry
 
 KINDS = ("positive", "semi-positive")
@@ -51,10 +50,7 @@ def _tile_latlon(name: str) -> tuple[float, float]:
 
 def audit_labels(root: str, labels: str = "auto") -> Audit:
     """Derive every delta of every label file under ``root``'s label folder and compare."""
-    fs, base = fsspec.core.url_to_fs(root)
-    if not fs.isdir(base):
-        raise LayoutError(f"{root}: dataset root not found")
-    folder = label_folder(fs, base, labels)
+    fs, _, folder = open_root(root, labels)
     audit = Audit([], folder=folder)
     for city in CITIES:
         for name in LABEL_FILES.values():

@@ -3,9 +3,11 @@ the seeded validation fold, label-file reading and key safety."""
 
 from __future__ import annotations
 
+import hashlib
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from pipeline.records import QuarantineRow, Sample, in_validation_fold
 from viewbridge.errors import UserError
@@ -39,9 +41,45 @@ class Source:
     read: Callable[[str, dict, set[str] | None], SourceIndex]
 
 
+@dataclass
+class LabelScan:
+    """What a source found while reading a root: the cities present and missing, and every label
+    file read with its digest. ``info`` is the index's ``info`` (written to the manifest's
+    ``source``); its ``split_fingerprint`` lets a resume refuse labels that changed in between."""
+
+    root: str
+    cross_train: tuple[str, ...]
+    cross_test: tuple[str, ...]
+    present: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+    label_files: dict[str, str] = field(default_factory=dict)
+    _fingerprint: Any = field(default_factory=hashlib.sha256, repr=False)
+
+    def add_labels(self, role: str, path: str, lines: list[str], digested: str) -> tuple[str, str, list[str]]:
+        """Record one label file; returns ``(role, path, lines)`` for :func:`collect_entries`.
+        ``digested`` is the text its digest covers (each source keeps the text it has always hashed,
+        so outputs written by earlier versions still resume)."""
+        digest = hashlib.sha256(digested.encode())
+        self._fingerprint.update(path.encode() + digest.digest())
+        self.label_files[path] = digest.hexdigest()
+        return role, path, lines
+
+    def info(self, label_folder: str) -> dict:
+        return {"root": self.root, "label_folder": label_folder, "cities": self.present,
+                "missing_cities": self.missing,
+                "missing_splits": missing_protocol_splits(self.present, self.cross_train, self.cross_test),
+                "split_fingerprint": self._fingerprint.hexdigest(), "label_files": self.label_files}
+
+
 def join(base: str, *parts: str) -> str:
     """An fsspec path below ``base``."""
     return "/".join([base.rstrip("/"), *parts])
+
+
+def missing_file(key: str, source: str, path: str, what: str) -> QuarantineRow:
+    """The quarantine row of a sample whose ``path`` (a ``what``, e.g. "panorama listed in the labels")
+    is not in the root."""
+    return QuarantineRow(key, source, "missing_file", f"{path}: {what} is missing")
 
 
 def protocol_roles(key: str, city: str, same_area: str, in_cross_area: bool,

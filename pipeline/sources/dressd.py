@@ -13,22 +13,11 @@ corner box, camera pixel) is read by the shard task from ``tl_pos.txt``, not her
 from __future__ import annotations
 
 import functools
-import hashlib
 
 import fsspec
 
-from pipeline.records import QuarantineRow, Sample
-from pipeline.sources.common import (
-    LayoutError,
-    Source,
-    SourceIndex,
-    collect_entries,
-    file_names,
-    join,
-    missing_protocol_splits,
-    protocol_roles,
-    read_label_text,
-)
+from pipeline.records import Sample
+from pipeline.sources import common
 
 CITIES = ("Sydney", "Chicago", "Johannesburg", "Tokyo", "Rio", "London")
 CROSS_AREA_TRAIN = ("Tokyo", "Rio", "London")
@@ -63,78 +52,70 @@ def _parse_entry(line: str, city: str) -> tuple[str, str, dict]:
 
 
 def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
-                accept: set[str] | None = None) -> SourceIndex:
+                accept: set[str] | None = None) -> common.SourceIndex:
     """Build the source index of a DReSS-D root (full or partial).
 
     ``accept`` keeps only the listed keys (``<City>_<panoid>``) or panorama file names; the rest
     are not inputs at all (the paper's manually checked CVFM pairs are such a list).
     """
     fs, base = fsspec.core.url_to_fs(root)
-    if not fs.isdir(join(base, SPLIT_DIR)):
-        raise LayoutError(f"{root}: no DReSS-D split folder. Expected {SPLIT_DIR}/<City>/ holding "
+    if not fs.isdir(common.join(base, SPLIT_DIR)):
+        raise common.LayoutError(f"{root}: no DReSS-D split folder. Expected {SPLIT_DIR}/<City>/ holding "
                           f"{', '.join(v + '.txt' for v in SPLIT_FILES.values())}, and <City>/panorama/, "
                           "<City>/depth/North/, <City>/sat_img/<panoid>/ beside it")
     samples, quarantine, inputs, accepted = [], [], 0, set()
-    present, missing, fingerprint, label_files = [], [], hashlib.sha256(), {}
+    scan = common.LabelScan(root, CROSS_AREA_TRAIN, CROSS_AREA_TEST)
     for city in CITIES:
-        split_folder = join(base, SPLIT_DIR, city)
-        if not fs.isdir(split_folder) or not fs.isdir(join(base, city, "panorama")):
-            missing.append(city)
+        split_folder = common.join(base, SPLIT_DIR, city)
+        if not fs.isdir(split_folder) or not fs.isdir(common.join(base, city, "panorama")):
+            scan.missing.append(city)
             continue
-        present.append(city)
-        panos = file_names(fs, join(base, city, "panorama"))
-        sat_dirs = file_names(fs, join(base, city, "sat_img"))
+        scan.present.append(city)
+        panos = common.file_names(fs, common.join(base, city, "panorama"))
+        sat_dirs = common.file_names(fs, common.join(base, city, "sat_img"))
         label_lines = []
         for role, name in SPLIT_FILES.items():
-            path = join(split_folder, f"{name}.txt")
+            path = common.join(split_folder, f"{name}.txt")
             if not fs.isfile(path):
                 continue
-            text = read_label_text(fs, path)
-            digest = hashlib.sha256(text.encode())
-            fingerprint.update(path.encode() + digest.digest())
-            label_files[path] = digest.hexdigest()
-            label_lines.append((role, path, text.splitlines()))
-        entries, counted = collect_entries(city, label_lines, functools.partial(_parse_entry, city=city), quarantine,
-                                           accept, accepted)
+            text = common.read_label_text(fs, path)
+            label_lines.append(scan.add_labels(role, path, text.splitlines(), text))
+        entries, counted = common.collect_entries(city, label_lines, functools.partial(_parse_entry, city=city),
+                                                  quarantine, accept, accepted)
         inputs += counted
         for panoid, e in entries.items():
             key = f"{city}_{panoid}"
-            sat_dir = join(base, city, "sat_img", panoid)
+            sat_dir = common.join(base, city, "sat_img", panoid)
             if e["pano"] not in panos:
-                quarantine.append(QuarantineRow(key, e["source"], "missing_file",
-                                                f"{join(base, city, 'panorama', e['pano'])}: panorama "
-                                                "listed in the split is missing"))
+                pano_path = common.join(base, city, "panorama", e["pano"])
+                quarantine.append(common.missing_file(key, e["source"], pano_path, "panorama listed in the split"))
                 continue
             if panoid not in sat_dirs:
-                quarantine.append(QuarantineRow(key, e["source"], "missing_file",
-                                                f"{sat_dir}/satellite.jpg: satellite folder is missing"))
+                quarantine.append(common.missing_file(key, e["source"], f"{sat_dir}/satellite.jpg", "satellite folder"))
                 continue
-            roles = protocol_roles(key, city, e.get("same_area", ""), bool(e.get("cross_area")),
+            roles = common.protocol_roles(key, city, e.get("same_area", ""), bool(e.get("cross_area")),
                                    CROSS_AREA_TRAIN, split_seed, val_fraction)
             samples.append(Sample(
-                key=key, city=city, pano_path=join(base, city, "panorama", e["pano"]),
+                key=key, city=city, pano_path=common.join(base, city, "panorama", e["pano"]),
                 sat_path=f"{sat_dir}/satellite.jpg", pano_name=e["pano"], sat_name=f"sat_img/{panoid}",
                 lat=float(e["parts"][2]), lon=float(e["parts"][3]), cam_x_src=float("nan"),
                 cam_y_src=float("nan"), src_gsd=float("nan"), yaw=0.0, roles=roles, source=e["source"],
                 extra={"tl_pos": f"{sat_dir}/tl_pos.txt",
-                       "depth": join(base, city, "depth", "North", depth_name(e["pano"])),
+                       "depth": common.join(base, city, "depth", "North", depth_name(e["pano"])),
                        "rands": e["rands"], "camera_height_m": float(e["parts"][4])}))
-    if not present:
-        raise LayoutError(f"{root}: none of the DReSS-D cities {', '.join(CITIES)} has a split folder "
+    if not scan.present:
+        raise common.LayoutError(f"{root}: none of the DReSS-D cities {', '.join(CITIES)} has a split folder "
                           f"under {SPLIT_DIR}/ and images under <root>/<City>/panorama/")
-    info = {"root": root, "label_folder": join(base, SPLIT_DIR), "cities": present,
-            "missing_cities": missing,
-            "missing_splits": missing_protocol_splits(present, CROSS_AREA_TRAIN, CROSS_AREA_TEST),
-            "split_fingerprint": fingerprint.hexdigest(), "label_files": label_files}
+    info = scan.info(common.join(base, SPLIT_DIR))
     if accept is not None:
         info["accept_list_unmatched"] = sorted(accept - accepted)
-    return SourceIndex(samples, quarantine, inputs, info)
+    return common.SourceIndex(samples, quarantine, inputs, info)
 
 
-def read(root: str, config: dict, accept: set[str] | None = None) -> SourceIndex:
+def read(root: str, config: dict, accept: set[str] | None = None) -> common.SourceIndex:
     """The registry's reader: :func:`read_dressd` with the config's split settings."""
     return read_dressd(root, config["val_fraction"], config["split_seed"], accept)
 
 
-SOURCE = Source("dressd", f"{SPLIT_DIR}/<City>/*.txt, <City>/panorama/, <City>/depth/North/, "
+SOURCE = common.Source("dressd", f"{SPLIT_DIR}/<City>/*.txt, <City>/panorama/, <City>/depth/North/, "
                 "<City>/sat_img/<panoid>/{satellite.jpg,tl_pos.txt}", read)

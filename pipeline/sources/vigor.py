@@ -6,19 +6,18 @@ without the ``__corrected`` suffix) or the original ``splits/``; or a folder the
 
 from __future__ import annotations
 
-import hashlib
-
 import fsspec
 
 from pipeline.records import QuarantineRow, Sample
 from pipeline.sources.common import (
+    LabelScan,
     LayoutError,
     Source,
     SourceIndex,
     collect_entries,
     file_names,
     join,
-    missing_protocol_splits,
+    missing_file,
     protocol_roles,
     read_label_text,
 )
@@ -30,6 +29,14 @@ CROSS_AREA_TEST = ("SanFrancisco", "Chicago")
 LABEL_FILES = {"train": "same_area_balanced_train", "test": "same_area_balanced_test",
                "all": "pano_label_balanced"}
 LABEL_FOLDERS = {"corrected": "splits__corrected", "original": "splits"}
+
+
+def open_root(root: str, labels: str) -> tuple:
+    """(filesystem, root path, label folder) of a VIGOR root; a LayoutError names what is missing."""
+    fs, base = fsspec.core.url_to_fs(root)
+    if not fs.isdir(base):
+        raise LayoutError(f"{root}: dataset root not found")
+    return fs, base, label_folder(fs, base, labels)
 
 
 def label_folder(fs, base: str, labels: str) -> str:
@@ -89,32 +96,22 @@ def _parse_entry(line: str) -> tuple[str, str, dict]:
 def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                val_fraction: float = 0.2, split_seed: int = 0) -> SourceIndex:
     """Build the source index of a VIGOR root (full or partial download)."""
-    fs, base = fsspec.core.url_to_fs(root)
-    if not fs.isdir(base):
-        raise LayoutError(f"{root}: dataset root not found")
-    folder = label_folder(fs, base, labels)
+    fs, base, folder = open_root(root, labels)
     samples: list[Sample] = []
     quarantine: list[QuarantineRow] = []
     inputs = 0
-    present, missing, fingerprint, label_files = [], [], hashlib.sha256(), {}
+    scan = LabelScan(root, CROSS_AREA_TRAIN, CROSS_AREA_TEST)
     for city in CITIES:
         city_folder = join(folder, city)
         files = {role: read_label_file(fs, city_folder, name) for role, name in LABEL_FILES.items()}
         if not any(files.values()) or not fs.isdir(join(base, city, "panorama")):
-            missing.append(city)
+            scan.missing.append(city)
             continue
-        present.append(city)
+        scan.present.append(city)
         panos = file_names(fs, join(base, city, "panorama"))
         sats = file_names(fs, join(base, city, "satellite"))
-        label_lines = []
-        for role in ("train", "test", "all"):
-            if files[role] is None:
-                continue
-            path, lines = files[role]
-            digest = hashlib.sha256("\n".join(lines).encode())
-            fingerprint.update(path.encode() + digest.digest())
-            label_files[path] = digest.hexdigest()
-            label_lines.append((role, path, lines))
+        label_lines = [scan.add_labels(role, *files[role], "\n".join(files[role][1]))
+                       for role in ("train", "test", "all") if files[role] is not None]
         entries, counted = collect_entries(city, label_lines, _parse_entry, quarantine)
         inputs += counted
         for panoid, entry in entries.items():
@@ -126,14 +123,12 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
             for k, (sat, d_row, d_col) in enumerate(entry["sats"][: 4 if semi_positives else 1]):
                 skey = key if k == 0 else f"{key}_sp{k}"
                 if pano not in panos:
-                    quarantine.append(QuarantineRow(skey, entry["source"], "missing_file",
-                                                    f"{join(base, city, 'panorama', pano)}: "
-                                                    "panorama listed in the labels is missing"))
+                    quarantine.append(missing_file(skey, entry["source"], join(base, city, "panorama", pano),
+                                                   "panorama listed in the labels"))
                     continue
                 if sat not in sats:
-                    quarantine.append(QuarantineRow(skey, entry["source"], "missing_file",
-                                                    f"{join(base, city, 'satellite', sat)}: "
-                                                    "satellite image listed in the labels is missing"))
+                    quarantine.append(missing_file(skey, entry["source"], join(base, city, "satellite", sat),
+                                                   "satellite image listed in the labels"))
                     continue
                 cam_x, cam_y = geometry.vigor_delta_to_camera_px(d_row, d_col)
                 samples.append(Sample(
@@ -143,13 +138,10 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                     src_gsd=geometry.VIGOR_GSD[city], yaw=0.0, roles=roles, source=entry["source"],
                     sat_index=k))
             inputs += (min(len(entry["sats"]), 4) - 1) if semi_positives else 0
-    if not present:
+    if not scan.present:
         raise LayoutError(f"{root}: none of the VIGOR cities {', '.join(CITIES)} has labels under "
                           f"{folder} and images under <root>/<City>/panorama/")
-    info = {"root": root, "label_folder": folder, "cities": present, "missing_cities": missing,
-            "missing_splits": missing_protocol_splits(present, CROSS_AREA_TRAIN, CROSS_AREA_TEST),
-            "split_fingerprint": fingerprint.hexdigest(), "label_files": label_files}
-    return SourceIndex(samples, quarantine, inputs, info)
+    return SourceIndex(samples, quarantine, inputs, scan.info(folder))
 
 
 def read(root: str, config: dict, accept: set[str] | None = None) -> SourceIndex:
