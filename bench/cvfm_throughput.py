@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.worlds import dressd_world
+from bench.common import synth_world
 from pipeline.config import load_config
 from pipeline.depth import PRESETS, decode_depth
 from pipeline.jobs import prepare
@@ -47,7 +47,7 @@ def main() -> None:
     ap.add_argument("--shard-size", type=int, default=500)
     args = ap.parse_args()
     work = Path(args.work or f"/tmp/vb-bench-cvfm-{args.pairs}")
-    world = dressd_world(work / "world", args.pairs)
+    world = synth_world(work / "world", "dressd", args.pairs)
     config = load_config("cvfm")
     source = read_source("cvfm", str(world), config)
     depths = [decode_depth(Path(s.extra["depth"]).read_bytes(), s.extra["depth"], PRESETS["dressd"], (256, 512))

@@ -10,7 +10,6 @@ The pixels are those `prepare` stores for a synthetic VIGOR world rendered at VI
 
 from __future__ import annotations
 
-import argparse
 import os
 import tarfile
 import time
@@ -19,10 +18,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bench.worlds import vigor_world
-from pipeline.members import decode_member
+from bench.common import parse_args, synth_world
 from pipeline.config import load_config
 from pipeline.jobs import prepare
+from pipeline.members import decode_member
 from pipeline.sources.vigor import read_vigor
 
 SAT_SETTINGS = {
@@ -42,7 +41,7 @@ PANO_SETTINGS = {f"jpg q{q}": (".jpg", [cv2.IMWRITE_JPEG_QUALITY, q]) for q in (
 
 def stored_images(work: Path, panoramas: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(panoramas, satellite crops) as `prepare` stores them at the default sizes."""
-    world, data = vigor_world(work / "world", panoramas), work / "ds"
+    world, data = synth_world(work / "world", "vigor", panoramas), work / "ds"
     if not (data / "manifest.json").exists():
         prepare(read_vigor(str(world)), load_config("vigor"), data, workers=2, progress=False)
     panos, sats = [], []
@@ -71,10 +70,7 @@ def measure(images: list[np.ndarray], ext: str, params: list[int], reference_psn
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--panoramas", type=int, default=24)
-    ap.add_argument("--work", default="/tmp/vb-bench-encoders")
-    args = ap.parse_args()
+    args = parse_args(__doc__, 24, "/tmp/vb-bench-encoders")
     panos, sats = stored_images(Path(args.work), args.panoramas)
     os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:1])
     cv2.setNumThreads(1)

@@ -15,11 +15,8 @@ timed separately on this CPU; on a GPU it is one fused multiply over the batch.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import io
-import subprocess
-import sys
 import tarfile
 import time
 from pathlib import Path
@@ -28,8 +25,8 @@ import numpy as np
 import torch
 from transformers import Dinov2Config, Dinov2Model
 
-from bench.stream_throughput import free_port, pinned_seconds, rate
-from bench.worlds import vigor_world
+from bench.common import parse_args, served, synth_world
+from bench.stream_throughput import pinned_seconds, rate
 from pipeline.config import load_config
 from pipeline.jobs import prepare
 from pipeline.sources.vigor import read_vigor
@@ -105,12 +102,9 @@ def dequantise_seconds(url: str) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--panoramas", type=int, default=48)
-    ap.add_argument("--work", default="/tmp/vb-bench-features")
-    args = ap.parse_args()
+    args = parse_args(__doc__, 48, "/tmp/vb-bench-features")
     work = Path(args.work)
-    world = vigor_world(work / "world", args.panoramas)
+    world = synth_world(work / "world", "vigor", args.panoramas)
     model = vit_l_shaped(work / "dinov2-vitl-shaped")
     rows = []
     for dtype in ("float16", "int8"):
@@ -129,19 +123,11 @@ def main() -> None:
         if dtype == "int8":
             print(f"device-side dequantisation on this CPU: {dequantise_seconds(url) * 1e3:.1f} ms per sample")
         if dtype == "float16":
-            port = free_port()
-            server = subprocess.Popen([sys.executable, "-m", "http.server", "--bind", "127.0.0.1", str(port),
-                                       "--directory", str(data)], stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL)
-            time.sleep(1.0)
-            try:
-                http = f"http://127.0.0.1:{port}/manifest.json"
+            with served(data) as base:
                 for workers in (0, 2):
-                    make = functools.partial(open_stream, http, "all", fields=FIELDS, batch_size=BATCH,
-                                             num_workers=workers)
+                    make = functools.partial(open_stream, f"{base}/manifest.json", "all", fields=FIELDS,
+                                             batch_size=BATCH, num_workers=workers)
                     rows.append((dtype, "stream", "HTTP", workers, rate(make, workers)[0], mb))
-            finally:
-                server.terminate()
     print(f"{'features':<8} {'loader':<30} {'source':<10} {'cores':>5} {'samples/s':>9} {'MB/sample':>9} "
           f"{'GB/s':>6} {'fed step @48':>12}")
     for dtype, name, source, workers, per_s, mb in rows:

@@ -7,12 +7,11 @@ The floor is the same read, decode, stage and encode calls in a tight loop in on
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import time
 from pathlib import Path
 
-from bench.worlds import vigor_world
+from bench.common import parse_args, synth_world
 from pipeline.config import load_config
 from pipeline.jobs import prepare
 from pipeline.sample_builder import build_members
@@ -34,13 +33,9 @@ def job(source, config, out: Path, workers: int) -> tuple[float, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--panoramas", type=int, default=80)
-    ap.add_argument("--work", default="/tmp/vb-bench-prepare")
-    ap.add_argument("--shard-size", type=int, default=8)
-    args = ap.parse_args()
+    args = parse_args(__doc__, 80, "/tmp/vb-bench-prepare", ("--shard-size", {"type": int, "default": 8}))
     work = Path(args.work)
-    world = vigor_world(work / "world", args.panoramas)
+    world = synth_world(work / "world", "vigor", args.panoramas)
     config = load_config("vigor", overrides=(f"shard_size={args.shard_size}",))
     source = read_vigor(str(world))
     samples = source.samples

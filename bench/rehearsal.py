@@ -14,14 +14,13 @@ worker (Dask workers restarted before each stage), bytes per sample, and the dry
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 from pathlib import Path
 
 import torch
 
-from bench.worlds import vigor_world
+from bench.common import parse_args, synth_world
 from pipeline.config import load_config
 from pipeline.jobs import prepare
 from pipeline.preflight import preflight
@@ -87,12 +86,8 @@ def run_stage(client, root: Path, out: Path, config: dict, stages: tuple[str, ..
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--panoramas", type=int, default=1000, help="0: skip the images-only world")
-    ap.add_argument("--model-panoramas", type=int, default=48)
-    ap.add_argument("--vitl-panoramas", type=int, default=8)
-    ap.add_argument("--work", default="/tmp/vb-rehearsal")
-    args = ap.parse_args()
+    args = parse_args(__doc__, 1000, "/tmp/vb-rehearsal", ("--model-panoramas", {"type": int, "default": 48}),
+                      ("--vitl-panoramas", {"type": int, "default": 8}))  # --panoramas 0: no images-only world
     from dask.distributed import Client, LocalCluster
 
     work = Path(args.work)
@@ -107,7 +102,7 @@ def main() -> None:
                 ("vitl", args.vitl_panoramas, [("images", {}), ("dinov2", {"dinov2": models["vitl"]})])):
             if not panoramas:
                 continue
-            root, out = vigor_world(work / f"world-{panoramas}", panoramas, WORKERS), work / f"ds-{name}"
+            root, out = synth_world(work / f"world-{panoramas}", "vigor", panoramas, WORKERS), work / f"ds-{name}"
             shutil.rmtree(out, ignore_errors=True)
             config = load_config("vigor", overrides=("dinov2.batch_size=2", "height.batch_size=2"))
             done: tuple[str, ...] = ()

@@ -11,13 +11,10 @@ interpreter with --mds-python, or it is skipped. The raw-file baseline runs with
 
 from __future__ import annotations
 
-import argparse
 import functools
 import multiprocessing
 import os
-import socket
 import subprocess
-import sys
 import tarfile
 import time
 from pathlib import Path
@@ -26,21 +23,15 @@ import numpy as np
 import torch
 from transformers import Dinov2Config, Dinov2Model
 
+from bench.common import parse_args, served, synth_world
 from bench.raw_baseline import raw_loader
-from bench.worlds import vigor_world
-from pipeline.members import decode_image_into, decode_member, image_shape
 from pipeline.config import load_config
 from pipeline.jobs import prepare
+from pipeline.members import decode_image_into, decode_member, image_shape
 from pipeline.sources.vigor import read_vigor
 from pipeline.stream import open_stream
 
 BATCH = 16
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 ALL_CORES = sorted(os.sched_getaffinity(0))
@@ -146,13 +137,9 @@ def floor(shard_dirs: list[Path], exts: tuple[str, ...], cores: int = 1) -> floa
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--panoramas", type=int, default=160)
-    ap.add_argument("--work", default="/tmp/vb-bench-stream")
-    ap.add_argument("--mds-python", default=None)
-    args = ap.parse_args()
+    args = parse_args(__doc__, 160, "/tmp/vb-bench-stream", ("--mds-python", {"default": None}))
     work = Path(args.work)
-    world = vigor_world(work / "world", args.panoramas)
+    world = synth_world(work / "world", "vigor", args.panoramas)
     model_dir = work / "dinov2-wide"
     if not model_dir.exists():
         torch.manual_seed(0)
@@ -177,17 +164,11 @@ def main() -> None:
             results[(codec, "floor cached features", 0)] = floor(
                 [data / "shards" / "images", data / "shards" / "dinov2"],
                 ("json", "grd_dino.npy", "sat_dino.npy"))
-            port = free_port()
-            server = subprocess.Popen([sys.executable, "-m", "http.server", "--bind", "127.0.0.1", str(port),
-                                       "--directory", str(data)], stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL)
-            time.sleep(1.0)
-            http = f"http://127.0.0.1:{port}/manifest.json"
-            for workers in (0, 2):
-                results[(codec, "stream images over HTTP", workers)] = rate(functools.partial(
-                    open_stream, http, "all", fields=image_fields, batch_size=BATCH,
-                    num_workers=workers), workers)
-            server.terminate()
+            with served(data) as base:
+                for workers in (0, 2):
+                    results[(codec, "stream images over HTTP", workers)] = rate(functools.partial(
+                        open_stream, f"{base}/manifest.json", "all", fields=image_fields, batch_size=BATCH,
+                        num_workers=workers), workers)
         if args.mds_python:
             for workers in (0, 2):
                 os.sched_setaffinity(0, ALL_CORES[:1] if workers == 0 else ALL_CORES)
