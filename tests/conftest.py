@@ -29,11 +29,18 @@ def private_cache(tmp_path_factory):
 SMALL = ("shard_size=3", "pano.height=128", "pano.width=256", "sat.size=128", "sat.gsd=0.6")
 
 
+def synth_world(tmp_path_factory, layout: str, panoramas: int) -> Path:
+    """A fresh synthetic world in the ``vigor`` or ``dressd`` layout (seed 0, two render processes)."""
+    from pipeline.synth.dressd_layout import write_dressd_world
+
+    root = tmp_path_factory.mktemp(f"{layout}_world")
+    (write_vigor_world if layout == "vigor" else write_dressd_world)(root, panoramas=panoramas, seed=0, workers=2)
+    return root
+
+
 @pytest.fixture(scope="session")
 def vigor_world(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("vigor_world")
-    write_vigor_world(root, panoramas=32, seed=0, workers=2)
-    return root
+    return synth_world(tmp_path_factory, "vigor", 32)
 
 
 @pytest.fixture(scope="session")
@@ -128,11 +135,7 @@ def model_config(tiny_models: dict, *extra: str) -> dict:
 
 @pytest.fixture(scope="session")
 def dressd_world(tmp_path_factory) -> Path:
-    from pipeline.synth.dressd_layout import write_dressd_world
-
-    root = tmp_path_factory.mktemp("dressd_world")
-    write_dressd_world(root, panoramas=12, seed=0, workers=2)
-    return root
+    return synth_world(tmp_path_factory, "dressd", 12)
 
 
 def run_source(dataset: str, root: Path, out: Path, *overrides: str, accept=None, **kw):

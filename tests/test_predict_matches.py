@@ -16,9 +16,8 @@ from pipeline.evaluate_matches import load_fields
 from pipeline.predict_matches import PredictionError, PredictOptions, predict
 from pipeline.sources import read_source
 from pipeline.stream import pose_labels
-from pipeline.synth.dressd_layout import write_dressd_world
 from pipeline.training import run_train, train_config
-from tests.conftest import run_source
+from tests.conftest import run_source, synth_world
 from viewbridge import dense_matching, geometry, matches
 from viewbridge.metrics import cvfm_scores, dense_scores
 from viewbridge.model.config import ModelConfig
@@ -32,9 +31,7 @@ SMALL = ("shard_size=16", "pano.height=256", "pano.width=512", "sat.size=256", "
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("cvfm_world")
-    write_dressd_world(root, panoramas=160, seed=0, workers=2)
-    return root
+    return synth_world(tmp_path_factory, "dressd", 160)
 
 
 @pytest.fixture(scope="module")
