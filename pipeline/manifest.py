@@ -6,12 +6,11 @@ import json
 from collections import Counter
 from pathlib import Path
 
-import fsspec
 import jsonschema
 
 import pipeline
 from pipeline.records import SPLIT_NAMES
-from pipeline.remote import check_relative_url
+from pipeline.remote import check_relative_url, read_url
 from viewbridge.errors import UserError
 
 FORMAT = "viewbridge-shards/1"
@@ -130,8 +129,7 @@ def load_manifest(url: str, allow_unsafe: bool = False) -> dict:
     absolute paths, no ``..``) unless ``allow_unsafe``.
     """
     try:
-        with fsspec.open(url, "rb") as f:
-            raw = f.read(MAX_MANIFEST_BYTES + 1)
+        raw = read_url(url, max_bytes=MAX_MANIFEST_BYTES)
         if len(raw) > MAX_MANIFEST_BYTES:
             raise ManifestError(f"{url}: larger than {MAX_MANIFEST_BYTES} bytes; not a manifest")
         manifest = json.loads(raw)
@@ -142,6 +140,8 @@ def load_manifest(url: str, allow_unsafe: bool = False) -> dict:
         raise ManifestError(f"{url}: not valid JSON ({str(err).splitlines()[0][:200]})") from None
     except RecursionError:
         raise ManifestError(f"{url}: not valid JSON (nested too deeply)") from None
+    except OSError as err:  # a folder, no permission, a server that keeps failing (after retries)
+        raise ManifestError(f"{url}: manifest could not be read ({err})") from None
     if not isinstance(manifest, dict):
         raise ManifestError(f"{url}: schema violation at (top level): expected a JSON object, found "
                             f"{type(manifest).__name__}")

@@ -15,6 +15,7 @@ from pipeline.atomic import write_bytes_atomic
 from viewbridge.errors import UserError
 
 TRANSIENT = (OSError, TimeoutError, ConnectionError)
+PERMANENT = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)  # retrying cannot help
 
 
 class UnsafeManifestError(UserError):
@@ -68,7 +69,7 @@ def with_retries(fn, what: str, attempts: int = 4, base_delay: float = 0.2):
     for attempt in range(attempts):
         try:
             return fn()
-        except FileNotFoundError:
+        except PERMANENT:
             raise
         except TRANSIENT as err:
             if attempt == attempts - 1:

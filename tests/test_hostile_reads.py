@@ -6,6 +6,7 @@ import json
 import os
 import shutil
 import threading
+import time
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
@@ -98,6 +99,14 @@ def test_malformed_manifests_are_one_line_errors(tmp_path, content, expected):
     with pytest.raises(ManifestError, match=expected) as err:
         load_manifest(str(path))
     assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_folder_named_like_a_manifest_is_a_one_line_error_without_retries(tmp_path):
+    (tmp_path / "manifest.json").mkdir()
+    start = time.perf_counter()
+    with pytest.raises(ManifestError, match="manifest could not be read"):
+        load_manifest(str(tmp_path / "manifest.json"))
+    assert time.perf_counter() - start < 1.0  # not retried: three backoffs would take 1.4 s
 
 
 def test_missing_index_is_a_clear_error(small_dataset, tmp_path):
