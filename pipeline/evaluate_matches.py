@@ -9,8 +9,8 @@ from dataclasses import replace
 import fsspec
 import numpy as np
 
-from pipeline.codecs import decode_member
 from pipeline.manifest import load_manifest, shard_url
+from pipeline.members import decode_member
 from pipeline.remote import fetch_verified, read_parquet
 from pipeline.shards import iter_samples
 from pipeline.stages.cvfm import decode_field
@@ -81,18 +81,20 @@ def evaluate(manifest_url: str, matches: tuple[str, ...] = (), dense: tuple[str,
     pairs, manifest = load_fields(manifest_url)
     info = {"pairs": len(pairs), "gsd": manifest["config"]["sat"]["gsd"], "unknown_keys": {},
             "pairs_without_predictions": {}}
+
+    def load(spec: str, loader) -> tuple[str, str, dict]:
+        label, path = labelled(spec)
+        predicted = loader(path)
+        info["unknown_keys"][label] = sorted(set(predicted) - set(pairs))
+        info["pairs_without_predictions"][label] = len(set(pairs) - set(predicted))
+        return label, path, predicted
+
     scores = []
     for spec in matches:
-        label, path = labelled(spec)
-        predictions = load_predictions(path)
-        info["unknown_keys"][label] = sorted(set(predictions) - set(pairs))
-        info["pairs_without_predictions"][label] = len(set(pairs) - set(predictions))
+        label, _, predictions = load(spec, load_predictions)
         scores += [replace(cvfm_scores(pairs, predictions, n), method=label) for n in n_values]
     for spec in dense:
-        label, path = labelled(spec)
-        fields = load_dense(path)
-        info["unknown_keys"][label] = sorted(set(fields) - set(pairs))
-        info["pairs_without_predictions"][label] = len(set(pairs) - set(fields))
+        label, path, fields = load(spec, load_dense)
         try:
             scores.append(replace(dense_scores(pairs, fields), method=label))
         except ValueError as err:
