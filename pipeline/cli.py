@@ -226,11 +226,10 @@ def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -
 
     dataset = open_dataset(manifest)
     key = key or dataset.table("index", columns=["key"])["key"][0].as_py()
-    draw = inspect_cvfm if dataset.kind == "cvfm" else inspect_images
-    try:
-        meta = draw(manifest, key, out_png, matches) if dataset.kind == "cvfm" else draw(manifest, key, out_png)
-    except KeyError as err:
-        raise click.ClickException(str(err.args[0])) from None
+    if dataset.kind == "cvfm":
+        meta = inspect_cvfm(dataset, key, out_png, matches)
+    else:
+        meta = inspect_images(dataset, key, out_png)
     click.echo(f"inspect: {key} ({meta['city']}) -> {out_png}")
 
 

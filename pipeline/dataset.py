@@ -1,11 +1,15 @@
 """A prepared dataset opened once: its manifest fetched, schema-checked and resolved, then handed to
-the stream, the trainer and the evaluators instead of a URL each of them loads again."""
+the stream, the trainer, the evaluators, verify, inspect and report instead of a URL each of them
+loads again. Every reader takes a manifest URL or a :class:`Dataset` (``open_dataset``)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.manifest import load_manifest, table_url
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from pipeline.manifest import load_manifest, shard_url, table_url
 from pipeline.remote import read_parquet
 
 
@@ -29,9 +33,24 @@ class Dataset:
         entry = self.manifest["fields"].get("grd_dino.npy")
         return entry.get("channels") if entry and isinstance(entry.get("channels"), int) else None
 
+    def shard_url(self, relative: str) -> str:
+        """The URL of a shard the manifest names (relative to it)."""
+        return shard_url(self.url, relative)
+
+    def table_url(self, name: str) -> str:
+        """Where the ``index`` or ``quarantine`` table is (a published copy names its own path)."""
+        return table_url(self.url, self.manifest, name)
+
     def table(self, name: str, columns: list[str] | None = None):
-        """The ``index`` or ``quarantine`` table (pyarrow), wherever the manifest says it is."""
-        return read_parquet(table_url(self.url, self.manifest, name), columns=columns)
+        """The ``index`` or ``quarantine`` table (pyarrow)."""
+        return read_parquet(self.table_url(name), columns=columns)
+
+    def shards_of(self, keys: list[str]) -> dict[str, str]:
+        """key -> its images-stage shard (index.parquet's ``shard``), from one read of the index;
+        keys the index does not hold are left out."""
+        index = self.table("index", columns=["key", "shard"])
+        hit = index.filter(pc.is_in(index["key"], value_set=pa.array(keys, pa.string())))
+        return dict(zip(hit["key"].to_pylist(), hit["shard"].to_pylist(), strict=True))
 
 
 def open_dataset(source: str | Dataset, allow_unsafe: bool = False) -> Dataset:

@@ -9,7 +9,7 @@ from dataclasses import replace
 import fsspec
 import numpy as np
 
-from pipeline.manifest import load_manifest, shard_url
+from pipeline.dataset import Dataset, open_dataset
 from pipeline.members import decode_member
 from pipeline.remote import fetch_verified, read_parquet
 from pipeline.shards import iter_samples
@@ -25,20 +25,20 @@ class EvaluationError(UserError):
     pass
 
 
-def load_fields(manifest_url: str) -> tuple[dict, dict]:
-    """(key -> (field_xy, valid, (W, H)), manifest) for every pair of a CVFM dataset."""
-    manifest = load_manifest(manifest_url)
-    if manifest["dataset"] != "cvfm":
-        raise EvaluationError(f"{manifest_url}: a {manifest['dataset']!r} dataset, not CVFM "
+def load_fields(source: str | Dataset) -> tuple[dict, Dataset]:
+    """(key -> (field_xy, valid, (W, H)), the dataset) for every pair of a CVFM dataset."""
+    dataset = open_dataset(source)
+    if dataset.kind != "cvfm":
+        raise EvaluationError(f"{dataset.url}: a {dataset.kind!r} dataset, not CVFM "
                               "(build one with `pipeline build-cvfm`)")
     pairs = {}
-    for shard in manifest["shards"]:
-        data = fetch_verified(shard_url(manifest_url, shard["url"]), shard["sha256"], shard["bytes"])
+    for shard in dataset.manifest["shards"]:
+        data = fetch_verified(dataset.shard_url(shard["url"]), shard["sha256"], shard["bytes"])
         for key, members in iter_samples(io.BytesIO(data), select={"json", "cvfm.npz"}.__contains__):
             meta = decode_member("json", members["json"])
             field, valid = decode_field(decode_member("cvfm.npz", members["cvfm.npz"]))
             pairs[key] = (field, valid, (meta["pano_width"], meta["pano_height"]))
-    return pairs, manifest
+    return pairs, dataset
 
 
 def load_predictions(path: str) -> dict:
@@ -75,11 +75,11 @@ def labelled(spec: str) -> tuple[str, str]:
     return spec.rsplit("/", 1)[-1].split(".")[0], spec
 
 
-def evaluate(manifest_url: str, matches: tuple[str, ...] = (), dense: tuple[str, ...] = (),
+def evaluate(source: str | Dataset, matches: tuple[str, ...] = (), dense: tuple[str, ...] = (),
              n_values: tuple[int, ...] = (30,)) -> tuple[list[MatchScore], dict]:
     """Scores of each labelled prediction file (``LABEL=PATH`` or ``PATH``), sparse and dense."""
-    pairs, manifest = load_fields(manifest_url)
-    info = {"pairs": len(pairs), "gsd": manifest["config"]["sat"]["gsd"], "unknown_keys": {},
+    pairs, dataset = load_fields(source)
+    info = {"pairs": len(pairs), "gsd": dataset.manifest["config"]["sat"]["gsd"], "unknown_keys": {},
             "pairs_without_predictions": {}}
 
     def load(spec: str, loader) -> tuple[str, str, dict]:

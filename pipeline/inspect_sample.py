@@ -8,11 +8,9 @@ import math
 import cv2
 import fsspec
 import numpy as np
-import pyarrow.compute as pc
 
-from pipeline.manifest import load_manifest, shard_url, table_url
+from pipeline.dataset import Dataset, open_dataset
 from pipeline.members import decode_member
-from pipeline.remote import read_parquet
 from pipeline.shards import iter_samples
 from viewbridge import geometry
 from viewbridge.errors import UserError
@@ -25,37 +23,33 @@ class InspectError(UserError):
     """The sample cannot be drawn (the message says why)."""
 
 
-def stored_images(sample: dict, manifest_url: str) -> tuple[np.ndarray, np.ndarray]:
+def stored_images(sample: dict, dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
     """(panorama, satellite crop) of a sample read by :func:`read_sample`."""
     if "pano.jpg" not in sample:
-        raise InspectError(f"{manifest_url}: a fields-only CVFM build has no images to draw on; rebuild the "
+        raise InspectError(f"{dataset.url}: a fields-only CVFM build has no images to draw on; rebuild the "
                            "pairs to look at with images (`pipeline build-cvfm --accept-list keys.txt`)")
     return sample["pano.jpg"], next(v for k, v in sample.items() if k.startswith("sat."))
 
 
-def read_sample(manifest_url: str, key: str, manifest: dict | None = None,
-                shard: str | None = None) -> tuple[dict, dict]:
-    """(manifest, {ext: decoded member}) of one sample from every stage's shard.
+def read_sample(dataset: Dataset, key: str, shard: str | None = None) -> dict:
+    """{ext: decoded member} of one sample, from every stage's shard.
 
-    A caller that already holds the manifest and the sample's index ``shard`` passes them, so
-    neither the manifest nor the index is read again."""
-    manifest = manifest or load_manifest(manifest_url)
+    ``shard``: the sample's images-stage shard (index.parquet's column), when the caller has read
+    the index already (:meth:`Dataset.shards_of`); else the index is read for this key."""
     if shard is None:
-        index = read_parquet(table_url(manifest_url, manifest, "index"), columns=["key", "shard"])
-        hit = index.filter(pc.equal(index["key"], key))
-        if hit.num_rows == 0:
-            raise KeyError(f"{key!r} is not in {manifest_url} (see index.parquet for the keys)")
-        shard = hit["shard"][0].as_py()
+        shard = dataset.shards_of([key]).get(key)
+        if shard is None:
+            raise InspectError(f"{key!r} is not in {dataset.url} (see index.parquet for the keys)")
     name = shard.rsplit("/", 1)[-1]
     sample: dict = {}
-    for shard in manifest["shards"]:
-        if shard["url"].rsplit("/", 1)[-1] != name:
+    for entry in dataset.manifest["shards"]:
+        if entry["url"].rsplit("/", 1)[-1] != name:
             continue
-        with fsspec.open(shard_url(manifest_url, shard["url"]), "rb") as f:
+        with fsspec.open(dataset.shard_url(entry["url"]), "rb") as f:
             for k, members in iter_samples(io.BytesIO(f.read())):
                 if k == key:
                     sample.update({ext: decode_member(ext, d) for ext, d in members.items()})
-    return manifest, sample
+    return sample
 
 
 def draw_panorama(pano: np.ndarray, yaw: float) -> np.ndarray:
@@ -99,11 +93,12 @@ def compose(panel_top: np.ndarray, panels: list[np.ndarray], caption: str) -> np
     return np.concatenate([bar] + rows, axis=0)
 
 
-def inspect_images(manifest_url: str, key: str, out_png: str) -> dict:
+def inspect_images(source: str | Dataset, key: str, out_png: str) -> dict:
     """Write the picture of one images-stage sample; returns its metadata."""
-    _, sample = read_sample(manifest_url, key)
+    dataset = open_dataset(source)
+    sample = read_sample(dataset, key)
     meta = sample["json"]
-    pano, sat = stored_images(sample, manifest_url)
+    pano, sat = stored_images(sample, dataset)
     caption = (f"{key}  cam=({meta['cam_x']:.1f}, {meta['cam_y']:.1f}) px  gsd={meta['gsd']} m/px  "
                f"yaw={meta['yaw']:.1f} deg")
     picture = compose(draw_panorama(pano, meta["yaw"]), [draw_satellite(sat, meta)],
@@ -152,13 +147,14 @@ def draw_cvfm(pano: np.ndarray, sat: np.ndarray, field: np.ndarray, valid: np.nd
     return canvas
 
 
-def inspect_cvfm(manifest_url: str, key: str, out_png: str, matches_path: str | None = None) -> dict:
+def inspect_cvfm(source: str | Dataset, key: str, out_png: str, matches_path: str | None = None) -> dict:
     from pipeline.evaluate_matches import load_predictions
     from pipeline.stages.cvfm import decode_field
 
-    _, sample = read_sample(manifest_url, key)
+    dataset = open_dataset(source)
+    sample = read_sample(dataset, key)
     meta = sample["json"]
-    pano, sat = stored_images(sample, manifest_url)
+    pano, sat = stored_images(sample, dataset)
     field, valid = decode_field(sample["cvfm.npz"])
     matches = load_predictions(matches_path).get(key) if matches_path else None
     picture = draw_cvfm(pano, sat, field, valid, matches)

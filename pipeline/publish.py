@@ -19,7 +19,8 @@ import fsspec
 from tqdm import tqdm
 
 from pipeline.atomic import write_bytes_atomic
-from pipeline.manifest import TABLES, load_manifest, shard_url, table_url
+from pipeline.dataset import Dataset, open_dataset
+from pipeline.manifest import TABLES
 from pipeline.remote import fetch_verified, is_local, local_path, read_url, with_retries
 from viewbridge.errors import UserError
 
@@ -76,16 +77,17 @@ def _put(url: str, data: bytes, sha256: str) -> bool:
     return True
 
 
-def publish(manifest_url: str, dest: str, progress: bool = True) -> dict:
+def publish(source: str | Dataset, dest: str, progress: bool = True) -> dict:
     """Upload shards and tables to content-addressed paths (verified before and after), then the manifest."""
-    manifest = load_manifest(manifest_url)
+    dataset = open_dataset(source)
+    manifest, manifest_url = dataset.manifest, dataset.url
     dest = dest.rstrip("/")
     if _same_folder(manifest_url, dest):
         raise PublishError(f"{dest}: is the folder of {manifest_url} itself; publish to another folder")
     uploaded, reused = 0, 0
     published = json.loads(json.dumps(manifest))
     for shard in tqdm(published["shards"], desc="publish", unit="shard", disable=not progress):
-        data = fetch_verified(shard_url(manifest_url, shard["url"]), shard["sha256"], shard["bytes"])
+        data = fetch_verified(dataset.shard_url(shard["url"]), shard["sha256"], shard["bytes"])
         shard["url"] = content_path(shard["url"], shard["sha256"])
         if _put(f"{dest}/{shard['url']}", data, shard["sha256"]):
             uploaded += len(data)
@@ -94,7 +96,7 @@ def publish(manifest_url: str, dest: str, progress: bool = True) -> dict:
     renamed = {old["url"]: new["url"] for old, new in zip(manifest["shards"], published["shards"], strict=True)}
     published["tables"], tables = {}, {}
     for name in TABLES:
-        data = read_url(table_url(manifest_url, manifest, name))
+        data = read_url(dataset.table_url(name))
         if name == "index":
             data = _index_with_urls(data, renamed)
         sha = hashlib.sha256(data).hexdigest()

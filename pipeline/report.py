@@ -15,9 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.dataset import Dataset, open_dataset
 from pipeline.inspect_sample import draw_cvfm, draw_panorama, draw_satellite, read_sample, stored_images
-from pipeline.manifest import load_manifest, table_url
-from pipeline.remote import read_parquet
 from pipeline.stages.cvfm import decode_field
 
 FULL_SIZE = {"vigor": (105214, "VIGOR's 105,214 panoramas"), "cvfm": (32509, "the paper's 32,509 CVFM pairs")}
@@ -67,14 +66,13 @@ def histogram(values: np.ndarray, lo: float, hi: float, label: str, w: int = 360
     return img
 
 
-def _thumbnail(manifest_url: str, manifest: dict, row: dict) -> np.ndarray:
+def _thumbnail(dataset: Dataset, row: dict) -> np.ndarray:
     """Panorama with north, crop with camera and heading, the height map; CVFM: the overlay."""
-    _, sample = read_sample(manifest_url, row["key"], manifest, row["shard"])
+    sample = read_sample(dataset, row["key"], row["shard"])
     meta = sample["json"]
-    if manifest["dataset"] == "cvfm":
-        pano, sat = stored_images(sample, manifest_url)
+    pano, sat = stored_images(sample, dataset)
+    if dataset.kind == "cvfm":
         return draw_cvfm(pano, sat, *decode_field(sample["cvfm.npz"]))
-    pano, sat = stored_images(sample, manifest_url)
     top = draw_panorama(pano, meta["yaw"])
     panels = [draw_satellite(sat, meta)]
     if "height.npy" in sample:
@@ -88,13 +86,14 @@ def _thumbnail(manifest_url: str, manifest: dict, row: dict) -> np.ndarray:
     return np.concatenate([top, row], axis=0)
 
 
-def build_report(manifest_url: str, out: str | Path, audit_dir: str | None = None, thumbnails: int = 8) -> Path:
+def build_report(source: str | Dataset, out: str | Path, audit_dir: str | None = None, thumbnails: int = 8) -> Path:
     """Write ``out/report.html`` (and its pictures); returns the page's path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    manifest = load_manifest(manifest_url)
-    index = read_parquet(table_url(manifest_url, manifest, "index")).to_pylist()
-    quarantine = read_parquet(table_url(manifest_url, manifest, "quarantine")).to_pylist()
+    dataset = open_dataset(source)
+    manifest, manifest_url = dataset.manifest, dataset.url
+    index = dataset.table("index").to_pylist()
+    quarantine = dataset.table("quarantine").to_pylist()
     counts = manifest["counts"]
     parts = [f"<h1>{html.escape(manifest['dataset'])} dataset report</h1>",
              f"<p>{html.escape(manifest_url)}<br>format {html.escape(manifest['format'])}, config "
@@ -137,7 +136,7 @@ def build_report(manifest_url: str, out: str | Path, audit_dir: str | None = Non
     step = max(len(index) // max(thumbnails, 1), 1)
     figures = []
     for r in index[::step][:thumbnails]:
-        name = _png(out / f"thumb_{len(figures)}.png", _thumbnail(manifest_url, manifest, r))
+        name = _png(out / f"thumb_{len(figures)}.png", _thumbnail(dataset, r))
         figures.append(f'<figure><img src="{name}" alt="{html.escape(r["key"])}"><figcaption>{html.escape(r["key"])} '
                        f'({html.escape(r["city"])}, yaw {r["yaw"]:.1f} deg)</figcaption></figure>')
     parts.append("<h2>Samples</h2><p>panorama with north (red line), crop with camera and heading (red), the "

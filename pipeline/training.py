@@ -132,13 +132,13 @@ def roll_method(orientation: str, cfg: dict, approximate_roll: bool) -> str:
     return "token-roll"
 
 
-def run_evaluate(manifest_url: str, split: str, checkpoint: str, orientation: str, ransac: bool,
+def run_evaluate(source: str | Dataset, split: str, checkpoint: str, orientation: str, ransac: bool,
                  cfg: dict, out_dir: str | None, approximate_roll: bool = False) -> tuple[dict, list[dict]]:
     keep_freed_memory()
     roll = roll_method(orientation, cfg, approximate_roll)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model, _ = load_model(checkpoint, device)
-    dataset = open_dataset(manifest_url)
+    dataset = open_dataset(source)
     fields = check_inputs(dataset.manifest, split, cfg, ("grd_dino", "sat_dino", "meta"))
     loader = model_inputs(dataset, split, cfg, False, fields, orientation)
     records = evaluate_loader(model, loader, device, use_ransac=ransac, known_orientation=orientation == "known")
@@ -156,19 +156,20 @@ RESULT_COLUMNS = ("split", "orientation", "ransac", "solver", "roll", "n", "loc_
                   "ori_mean_deg", "ori_median_deg")
 
 
-def evaluate_protocols(manifest_url: str, splits: tuple[str, ...], checkpoint: str, orientations: tuple[str, ...],
+def evaluate_protocols(source: str | Dataset, splits: tuple[str, ...], checkpoint: str, orientations: tuple[str, ...],
                        ransac: bool, cfg: dict, out_dir: str | None, approximate_roll: bool = False) -> list[dict]:
     """One summary row per (split, orientation, RANSAC off / on); the first protocol's samples drawn
     into ``out_dir/samples.png``."""
+    dataset = open_dataset(source)  # read once for every protocol
     rows = []
     for split in splits:
         for orientation in orientations:
             for use_ransac in ((False, True) if ransac else (False,)):
-                summary, records = run_evaluate(manifest_url, split, checkpoint, orientation, use_ransac, cfg,
+                summary, records = run_evaluate(dataset, split, checkpoint, orientation, use_ransac, cfg,
                                                 out_dir, approximate_roll)
                 rows.append(summary)
                 if out_dir and len(rows) == 1:
-                    plot_samples(records, manifest_url, f"{out_dir}/samples.png")
+                    plot_samples(records, dataset, f"{out_dir}/samples.png")
     return rows
 
 
@@ -195,15 +196,16 @@ def format_results(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot_samples(records: list[dict], manifest_url: str, png: str, count: int = 4) -> None:
+def plot_samples(records: list[dict], dataset: Dataset, png: str, count: int = 4) -> None:
     """Satellite crops with the true (green) and predicted (red) camera and heading."""
     import cv2
 
     from pipeline.inspect_sample import read_sample
 
     tiles = []
+    shards = dataset.shards_of([r["key"] for r in records[:count]])
     for r in records[:count]:
-        _, sample = read_sample(manifest_url, r["key"])
+        sample = read_sample(dataset, r["key"], shards[r["key"]])
         meta = sample["json"]
         sat = next(v for k, v in sample.items() if k.startswith("sat.")).copy()
         size, gsd = meta["sat_size"], meta["gsd"]

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 from tqdm import tqdm
 
-from pipeline.manifest import load_manifest, shard_url, table_url
+from pipeline.dataset import Dataset, open_dataset
 from pipeline.members import MemberError, decode_member
 from pipeline.remote import UnsafeManifestError, check_inside, read_parquet, read_url
 from pipeline.shards import iter_samples
@@ -33,11 +33,11 @@ def _fields_by_stage(manifest: dict) -> dict[str, set[str]]:
     return stages
 
 
-def check_shard(manifest: dict, manifest_url: str, shard: dict, decode: bool = True) -> tuple[int, str | None]:
+def check_shard(dataset: Dataset, shard: dict, decode: bool = True) -> tuple[int, str | None]:
     """(samples found, first problem or None) for one shard; reads at most its listed bytes (+1)."""
-    url = shard_url(manifest_url, shard["url"])
+    url = dataset.shard_url(shard["url"])
     try:
-        check_inside(url, manifest_url)
+        check_inside(url, dataset.url)
     except UnsafeManifestError as err:
         return 0, str(err)
     data = read_url(url, max_bytes=shard["bytes"])
@@ -46,7 +46,7 @@ def check_shard(manifest: dict, manifest_url: str, shard: dict, decode: bool = T
     digest = hashlib.sha256(data).hexdigest()
     if digest != shard["sha256"]:
         return 0, f"{url}: sha256 {digest[:12]}... does not match the manifest's {shard['sha256'][:12]}..."
-    expected = _fields_by_stage(manifest).get(shard["stage"], set())
+    expected = _fields_by_stage(dataset.manifest).get(shard["stage"], set())
     count = 0
     try:
         for key, members in iter_samples(io.BytesIO(data)):
@@ -64,16 +64,17 @@ def check_shard(manifest: dict, manifest_url: str, shard: dict, decode: bool = T
     return count, None
 
 
-def verify(manifest_url: str, decode: bool = True, progress: bool = False) -> VerifyReport:
+def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -> VerifyReport:
     """Check a prepared dataset; problems name the file at fault."""
-    manifest = load_manifest(manifest_url)
+    dataset = open_dataset(source)
+    manifest, manifest_url = dataset.manifest, dataset.url
     report = VerifyReport()
     counts = manifest["counts"]
     if counts["input"] != counts["written"] + counts["quarantined"]:
         report.problems.append(f"{manifest_url}: counts do not add up: input {counts['input']} != "
                                f"written {counts['written']} + quarantined {counts['quarantined']}")
     for name, expected in (("index", counts["written"]), ("quarantine", counts["quarantined"])):
-        url = table_url(manifest_url, manifest, name)
+        url = dataset.table_url(name)
         try:
             rows = read_parquet(url).num_rows
         except FileNotFoundError:
@@ -86,7 +87,7 @@ def verify(manifest_url: str, decode: bool = True, progress: bool = False) -> Ve
             report.problems.append(f"{url}: {rows} rows, manifest counts {expected}")
     per_stage: dict[str, int] = {}
     for shard in tqdm(manifest["shards"], desc="verify", unit="shard", disable=not progress):
-        found, problem = check_shard(manifest, manifest_url, shard, decode)
+        found, problem = check_shard(dataset, shard, decode)
         report.shards += 1
         report.samples += found
         report.bytes += shard["bytes"]

@@ -8,6 +8,7 @@ import shutil
 import threading
 import time
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 
 import pytest
 
@@ -146,3 +147,35 @@ def test_endless_inputs_behind_file_names_are_refused(world_copy, tmp_path):
     os.symlink("/dev/zero", tmp_path / "manifest.json")
     with pytest.raises(ManifestError, match="not a manifest"):
         load_manifest(str(tmp_path / "manifest.json"))
+
+
+def test_each_reader_fetches_the_manifest_and_the_index_once(served, tmp_path):
+    """Over HTTP, `pipeline inspect`, the report, verify and the trainer's sample plot open
+    the dataset once: one GET of manifest.json, at most one of index.parquet."""
+    import subprocess
+    import sys
+
+    import pyarrow.parquet as pq
+
+    from pipeline.dataset import open_dataset
+    from pipeline.report import build_report
+    from pipeline.training import plot_samples
+
+    root, base = served
+    url = f"{base}/data/manifest.json"
+    keys = pq.read_table(root / "data" / "index.parquet", columns=["key"])["key"].to_pylist()[:4]
+    records = [{"key": k, "true_east": 0.0, "true_north": 0.0, "true_yaw": 0.0, "pred_east": 1.0,
+                "pred_north": 1.0, "pred_yaw": 10.0, "loc_err_m": 1.4} for k in keys]
+    cli = str(Path(sys.executable).parent / "pipeline")
+    readers = {
+        "inspect": lambda: subprocess.run([cli, "inspect", url, "--key", keys[1], "--out", str(tmp_path / "k.png")],
+                                          check=True, capture_output=True),
+        "report": lambda: build_report(url, tmp_path / "report", thumbnails=3),
+        "verify": lambda: verify(url),
+        "plot": lambda: plot_samples(records, open_dataset(url), str(tmp_path / "samples.png")),
+    }
+    for name, read in readers.items():
+        _Logged.requests.clear()
+        read()
+        assert _Logged.requests.count("/data/manifest.json") == 1, (name, _Logged.requests)
+        assert _Logged.requests.count("/data/index.parquet") <= 1, (name, _Logged.requests)

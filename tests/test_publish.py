@@ -7,6 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import pipeline.publish
+from pipeline.dataset import open_dataset
 from pipeline.inspect_sample import read_sample
 from pipeline.publish import PublishError, publish
 from pipeline.verify import verify
@@ -48,7 +49,7 @@ def test_failed_publish_over_a_copy_leaves_it_valid(small_dataset, second_versio
     index = pq.read_table(dest / "index.parquet").to_pylist()  # the contract: shard = url as in the manifest
     urls = {s["url"] for s in json.loads((dest / "manifest.json").read_text())["shards"]}
     assert len(index) == 32 and {r["shard"] for r in index} <= urls
-    _, sample = read_sample(str(dest / "manifest.json"), index[0]["key"])
+    sample = read_sample(open_dataset(str(dest / "manifest.json")), index[0]["key"])
     assert "sat.jpg" in sample
 
 
