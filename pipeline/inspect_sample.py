@@ -52,6 +52,13 @@ def read_sample(dataset: Dataset, key: str, shard: str | None = None) -> dict:
     return sample
 
 
+def read_pictured(source: str | Dataset, key: str) -> tuple[dict, np.ndarray, np.ndarray]:
+    """(sample, panorama, satellite crop) of a sample whose images are stored."""
+    dataset = open_dataset(source)
+    sample = read_sample(dataset, key)
+    return sample, *stored_images(sample, dataset)
+
+
 def draw_panorama(pano: np.ndarray, yaw: float) -> np.ndarray:
     """The panorama with N/E/S/W marked where those azimuths fall."""
     out = pano.copy()
@@ -95,10 +102,8 @@ def compose(panel_top: np.ndarray, panels: list[np.ndarray], caption: str) -> np
 
 def inspect_images(source: str | Dataset, key: str, out_png: str) -> dict:
     """Write the picture of one images-stage sample; returns its metadata."""
-    dataset = open_dataset(source)
-    sample = read_sample(dataset, key)
+    sample, pano, sat = read_pictured(source, key)
     meta = sample["json"]
-    pano, sat = stored_images(sample, dataset)
     caption = (f"{key}  cam=({meta['cam_x']:.1f}, {meta['cam_y']:.1f}) px  gsd={meta['gsd']} m/px  "
                f"yaw={meta['yaw']:.1f} deg")
     picture = compose(draw_panorama(pano, meta["yaw"]), [draw_satellite(sat, meta)],
@@ -151,10 +156,8 @@ def inspect_cvfm(source: str | Dataset, key: str, out_png: str, matches_path: st
     from pipeline.evaluate_matches import load_predictions
     from pipeline.stages.cvfm import decode_field
 
-    dataset = open_dataset(source)
-    sample = read_sample(dataset, key)
+    sample, pano, sat = read_pictured(source, key)
     meta = sample["json"]
-    pano, sat = stored_images(sample, dataset)
     field, valid = decode_field(sample["cvfm.npz"])
     matches = load_predictions(matches_path).get(key) if matches_path else None
     picture = draw_cvfm(pano, sat, field, valid, matches)
