@@ -64,6 +64,14 @@ def world_copy(vigor_world, tmp_path) -> Path:
     return dst
 
 
+@pytest.fixture
+def dataset_copy(small_dataset, tmp_path) -> Path:
+    """A private copy of the prepared small dataset that a test may damage."""
+    dst = tmp_path / "ds"
+    shutil.copytree(small_dataset, dst)
+    return dst
+
+
 def small_config(*extra: str) -> dict:
     return load_config("vigor", overrides=SMALL + extra)
 

@@ -1,7 +1,6 @@
 """Streams: exactly once per epoch across ranks and workers, deterministic, resumable, safe."""
 
 import json
-import shutil
 from collections import Counter
 
 import numpy as np
@@ -188,38 +187,31 @@ def test_unknown_orientation_labels_match_the_pixel_roll(dataset):
         assert float(b["yaw"].abs().max()) <= 20.0 + 360 / 256
 
 
-@pytest.fixture
-def damaged(dataset, tmp_path):
-    out = tmp_path / "ds"
-    shutil.copytree(dataset, out)
-    return out
-
-
 def _first_shard(root, split="same_area/test"):
     manifest = json.loads((root / "manifest.json").read_text())
     group = manifest["splits"][split][0]
     return next(s["url"] for s in manifest["shards"] if s["group"] == group)
 
 
-def test_flipped_byte_and_truncation_are_caught_naming_the_shard(damaged):
-    shard = _first_shard(damaged)
-    path = damaged / shard
+def test_flipped_byte_and_truncation_are_caught_naming_the_shard(dataset_copy):
+    shard = _first_shard(dataset_copy)
+    path = dataset_copy / shard
     data = bytearray(path.read_bytes())
     data[700] ^= 0x40
     path.write_bytes(bytes(data))
     with pytest.raises(ShardChecksumError, match=shard.replace("/", ".")):
-        list(open_stream(str(damaged / "manifest.json"), "same_area/test", shuffle=False))
+        list(open_stream(str(dataset_copy / "manifest.json"), "same_area/test", shuffle=False))
     path.write_bytes(bytes(data[: len(data) // 2]))
     with pytest.raises(ShardChecksumError, match="corrupted shard"):
-        list(open_stream(str(damaged / "manifest.json"), "same_area/test", shuffle=False))
+        list(open_stream(str(dataset_copy / "manifest.json"), "same_area/test", shuffle=False))
 
 
-def test_pipe_url_is_refused_unless_allowed(damaged):
-    manifest = json.loads((damaged / "manifest.json").read_text())
+def test_pipe_url_is_refused_unless_allowed(dataset_copy):
+    manifest = json.loads((dataset_copy / "manifest.json").read_text())
     manifest["shards"][0]["url"] = "pipe:cat /etc/passwd"
-    (damaged / "manifest.json").write_text(json.dumps(manifest))
+    (dataset_copy / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(UnsafeManifestError, match="pipe:"):
-        open_stream(str(damaged / "manifest.json"), "same_area/test")
+        open_stream(str(dataset_copy / "manifest.json"), "same_area/test")
 
 
 def test_unknown_split_and_field_are_clear_errors(dataset):

@@ -1,7 +1,6 @@
 """`verify` names the first bad shard; `inspect` draws a sample."""
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,47 +20,40 @@ def dataset(small_dataset):
     return small_dataset
 
 
-@pytest.fixture
-def damaged(dataset, tmp_path):
-    out = tmp_path / "ds"
-    shutil.copytree(dataset, out)
-    return out
-
-
 def test_clean_dataset_verifies(dataset):
     run = subprocess.run([PIPELINE, "verify", str(dataset / "manifest.json")], capture_output=True,
                          text=True)
     assert run.returncode == 0 and "OK" in run.stdout
 
 
-def test_flipped_byte_is_caught_and_named(damaged):
-    shard = json.loads((damaged / "manifest.json").read_text())["shards"][3]["url"]
-    path = damaged / shard
+def test_flipped_byte_is_caught_and_named(dataset_copy):
+    shard = json.loads((dataset_copy / "manifest.json").read_text())["shards"][3]["url"]
+    path = dataset_copy / shard
     data = bytearray(path.read_bytes())
     data[len(data) // 3] ^= 0x01
     path.write_bytes(bytes(data))
-    report = verify(str(damaged / "manifest.json"))
+    report = verify(str(dataset_copy / "manifest.json"))
     assert not report.ok and shard in report.problems[0] and "sha256" in report.problems[0]
-    run = subprocess.run([PIPELINE, "verify", str(damaged / "manifest.json")], capture_output=True,
+    run = subprocess.run([PIPELINE, "verify", str(dataset_copy / "manifest.json")], capture_output=True,
                          text=True)
     assert run.returncode == 1 and shard in run.stderr
 
 
-def test_truncated_shard_is_caught(damaged):
-    shard = json.loads((damaged / "manifest.json").read_text())["shards"][0]["url"]
-    path = damaged / shard
+def test_truncated_shard_is_caught(dataset_copy):
+    shard = json.loads((dataset_copy / "manifest.json").read_text())["shards"][0]["url"]
+    path = dataset_copy / shard
     path.write_bytes(path.read_bytes()[:1000])
-    report = verify(str(damaged / "manifest.json"))
+    report = verify(str(dataset_copy / "manifest.json"))
     assert not report.ok and shard in report.problems[0] and "bytes" in report.problems[0]
 
 
-def test_manifest_refuses_pipe_and_escaping_urls(damaged):
-    manifest = json.loads((damaged / "manifest.json").read_text())
+def test_manifest_refuses_pipe_and_escaping_urls(dataset_copy):
+    manifest = json.loads((dataset_copy / "manifest.json").read_text())
     for bad in ("pipe:curl http://x/a.tar", "../elsewhere/a.tar", "/etc/a.tar"):
         manifest["shards"][0]["url"] = bad
-        (damaged / "manifest.json").write_text(json.dumps(manifest))
+        (dataset_copy / "manifest.json").write_text(json.dumps(manifest))
         with pytest.raises(UnsafeManifestError, match="refused"):
-            load_manifest(str(damaged / "manifest.json"))
+            load_manifest(str(dataset_copy / "manifest.json"))
 
 
 def test_inspect_draws_the_sample(dataset, tmp_path):
