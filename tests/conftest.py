@@ -141,6 +141,39 @@ def model_config(tiny_models: dict, *extra: str) -> dict:
     return config
 
 
+LEARNING_WORLD = ("pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3", "shard_size=16",
+                  "dinov2.pano_input=[252,504]", "dinov2.sat_input=[252,252]", "val_fraction=0.05",
+                  "source_sizes.pano=[512,1024]")
+WIDE = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "wide.yaml")
+
+
+@pytest.fixture(scope="session")
+def learning_dataset(tiny_models, tmp_path_factory) -> Path:
+    """A 500-panorama VIGOR world (379 train / 100 test, half VIGOR's panorama size) with features."""
+    root, out = tmp_path_factory.mktemp("learn_world"), tmp_path_factory.mktemp("learn_ds")
+    write_vigor_world(root, panoramas=500, seed=0, workers=2, test_fraction=0.2, pano_size=(512, 1024))
+    config = model_config(tiny_models, *LEARNING_WORLD)
+    source = read_vigor(str(root), config["labels"], config["semi_positives"], config["val_fraction"],
+                        config["split_seed"])
+    prepare(source, config, out, workers=2, progress=False, stages=("images", "dinov2"))
+    return out
+
+
+@pytest.fixture(scope="session")
+def wide_model(learning_dataset, tmp_path_factory) -> Path:
+    """`configs/train/wide.yaml` trained on the learning world's same-area training split (about
+    4 minutes on 2 cores): the trained model of the learning test and of the CVFM matching tests."""
+    import torch
+
+    from pipeline.training import run_train, train_config
+
+    torch.set_num_threads(2)
+    out = tmp_path_factory.mktemp("wide")
+    run_train(str(learning_dataset / "manifest.json"), "same_area/train", train_config(WIDE, ()), out,
+              log=lambda *_: None)
+    return out / "last.pt"
+
+
 @pytest.fixture(scope="session")
 def dressd_world(tmp_path_factory) -> Path:
     return synth_world(tmp_path_factory, "dressd", 12)

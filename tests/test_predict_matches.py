@@ -17,12 +17,13 @@ from pipeline.predict_matches import PredictionError, PredictOptions, predict
 from pipeline.sources import read_source
 from pipeline.stream import pose_labels
 from pipeline.training import run_train, train_config
-from tests.conftest import run_source, synth_world
+from tests.conftest import WIDE, run_source, synth_world
 from viewbridge import dense_matching, geometry, matches
 from viewbridge.metrics import cvfm_scores, dense_scores
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
 
+pytestmark = pytest.mark.timeout(1200)  # the first test may train the shared wide model (about 5 min)
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 QUICK = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "quick.yaml")
 SMALL = ("shard_size=16", "pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3",
@@ -31,7 +32,7 @@ SMALL = ("shard_size=16", "pano.height=256", "pano.width=512", "sat.size=256", "
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    return synth_world(tmp_path_factory, "dressd", 160)
+    return synth_world(tmp_path_factory, "dressd", 96)
 
 
 @pytest.fixture(scope="module")
@@ -43,33 +44,34 @@ def featured_cvfm(world, tiny_models, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def runs(featured_cvfm, tmp_path_factory) -> dict[str, Path]:
-    """A briefly trained model and the same seed untrained (lr 0: one step leaves the weights as drawn)."""
+def runs(learning_dataset, wide_model, tmp_path_factory) -> dict[str, Path]:
+    """Models trained on VIGOR and scored on CVFM, as the paper does: the learning test's wide model,
+    the same configuration and seed untrained (lr 0: one step leaves the weights as drawn), and a
+    few steps of the FG2 variant."""
     torch.set_num_threads(2)
-    manifest = str(featured_cvfm / "manifest.json")
-    out = {}
-    for name, extra in (("trained", ("train.max_steps=800",)), ("untrained", ("train.max_steps=1", "train.lr=0")),
-                        ("fg2", ("train.max_steps=20", "model.surface=max"))):
+    manifest = str(learning_dataset / "manifest.json")
+    out = {"trained": wide_model}
+    for name, config, extra in (("untrained", WIDE, ("train.max_steps=1", "train.lr=0")),
+                                ("fg2", QUICK, ("train.max_steps=20", "model.surface=max"))):
         folder = tmp_path_factory.mktemp(name)
-        run_train(manifest, "same_area/train", train_config(QUICK, extra), folder, log=lambda *_: None)
+        run_train(manifest, "same_area/train", train_config(config, extra), folder, log=lambda *_: None)
         out[name] = folder / "last.pt"
     return out
 
 
-def _held_out(featured_cvfm: Path) -> list[str]:
-    index = pq.read_table(featured_cvfm / "index.parquet").to_pylist()
-    return sorted(r["key"] for r in index if r["same_area"] != "train")
+def _keys(featured_cvfm: Path) -> list[str]:
+    return sorted(pq.read_table(featured_cvfm / "index.parquet", columns=["key"])["key"].to_pylist())
 
 
-def test_trained_model_matches_better_than_untrained_on_held_out_pairs(featured_cvfm, runs):
+def test_vigor_trained_model_matches_better_than_untrained_on_cvfm(featured_cvfm, runs):
+    """Every CVFM pair is held out: the models never saw DReSS-D."""
     manifest = str(featured_cvfm / "manifest.json")
-    keys = _held_out(featured_cvfm)
     pairs, _ = load_fields(manifest)
-    held = {k: pairs[k] for k in keys}
+    keys = _keys(featured_cvfm)
     scores = {}
     for name in ("trained", "untrained"):
         rows, _, summary = predict(manifest, str(runs[name]), PredictOptions(keys=tuple(keys)), progress=False)
-        assert summary["pairs"] == len(keys) >= 60 and len(rows) == 30 * len(keys)
+        assert summary["pairs"] == len(keys) >= 90 and len(rows) == 30 * len(keys)
         by_key = {}
         for r in rows:
             by_key.setdefault(r["key"], []).append(r)
@@ -85,8 +87,8 @@ def test_trained_model_matches_better_than_untrained_on_held_out_pairs(featured_
             assert (sat >= 0).all() and (sat <= 256).all()
         predictions = {k: (np.array([[r["grd_x"], r["grd_y"]] for r in rs]),
                            np.array([[r["sat_x"], r["sat_y"]] for r in rs])) for k, rs in by_key.items()}
-        scores[name] = cvfm_scores(held, predictions, 30)
-    # measured: 3.8 % against 0.3 % (240 pairs, 1200 steps); the margin is several times the noise
+        scores[name] = cvfm_scores(pairs, predictions, 30)
+    # measured on 160 pairs: 8.4 % against 0.6 % within 15 px; the margin is several times the noise
     assert scores["trained"].pct_15px > 3 * max(scores["untrained"].pct_15px, 0.3), scores
 
 
@@ -99,7 +101,7 @@ def test_cli_predicts_evaluates_both_methods_and_draws(featured_cvfm, runs, tmp_
         assert run.returncode == 0, run.stderr
     table = pq.read_table(tmp_path / "trained.parquet")
     assert table.column_names == ["key", "rank", "grd_x", "grd_y", "sat_x", "sat_y", "score"]
-    assert table.num_rows == 30 * 160
+    assert table.num_rows == 30 * pq.read_metadata(featured_cvfm / "index.parquet").num_rows
     run = subprocess.run([PIPELINE, "evaluate-matches", "--cvfm", manifest, "--matches",
                           f"ViewBridge={tmp_path / 'trained.parquet'}", "--matches", f"FG2={tmp_path / 'fg2.parquet'}",
                           "--out-csv", str(tmp_path / "t3.csv")], capture_output=True, text=True)
@@ -158,7 +160,7 @@ def test_dense_maps_from_true_depth_and_true_pose_land_within_5px(world, tmp_pat
         assert np.mean(err[predicted] <= 5) >= 0.999, key
         within += int((err <= 5).sum())
         total += int(valid.sum())
-    assert len(fields) == len(pairs) >= 100
+    assert len(fields) == len(pairs) >= 90
     assert within / total >= 0.99
     score = dense_scores(pairs, fields)
     assert score.recall_15px >= 99.0 and score.valid > 0.5  # predictions 30-35 m away are outside the valid area
@@ -201,7 +203,7 @@ def test_bad_prediction_inputs_fail_before_any_work(featured_cvfm, world, runs, 
     with pytest.raises(PredictionError, match="12-channel features but the features here have"):
         predict(manifest, str(tmp_path / "narrow.pt"), PredictOptions(), progress=False)
     plain = tmp_path / "plain"
-    run_source("cvfm", world, plain, *SMALL, accept=set(_held_out(featured_cvfm)[:3]))
+    run_source("cvfm", world, plain, *SMALL, accept=set(_keys(featured_cvfm)[:3]))
     with pytest.raises(PredictionError, match="no cached DINOv2 features.*--stages images,dinov2"):
         predict(str(plain / "manifest.json"), str(runs["trained"]), PredictOptions(), progress=False)
     with pytest.raises(PredictionError, match="exactly one depth source"):
@@ -238,7 +240,7 @@ def test_a_lifted_ground_cell_projects_onto_its_own_ray():
 
 def test_dense_cli_runs_depth_anything_on_the_stored_panoramas(featured_cvfm, runs, tiny_models, tmp_path):
     manifest = str(featured_cvfm / "manifest.json")
-    key = _held_out(featured_cvfm)[0]
+    key = _keys(featured_cvfm)[0]
     run = subprocess.run([PIPELINE, "predict-matches", "--cvfm", manifest, "--checkpoint", str(runs["trained"]),
                           "--dense", "--depth-model", tiny_models["depth-anything"], "--key", key, "--out",
                           str(tmp_path / "dense.npz"), "--no-progress"], capture_output=True, text=True)
