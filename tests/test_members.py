@@ -93,3 +93,21 @@ def test_the_header_parser_agrees_with_libjpeg_turbo(progressive):
     assert jpeg_size(data) == (height, width) == (33, 71)
     assert png_size(encode_member("png", image)) == (33, 71)
     assert jpeg_size(b"\x89PNG") is None and png_size(data) is None
+
+
+def test_npy_headers_parsed_once_per_field_still_refuse_and_read_every_version():
+    """The header parse is cached by its bytes: a pickle is refused every time, version 2 headers
+    read, and bytes cut inside the header fail as numpy's reader fails."""
+    objects = io.BytesIO()
+    np.save(objects, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    for _ in range(2):
+        with pytest.raises(MemberError, match="pickle"):
+            decode_member("x.npy", objects.getvalue())
+    array = np.arange(10, dtype=np.int32).reshape(2, 5)
+    v2 = io.BytesIO()
+    np.lib.format.write_array(v2, array, version=(2, 0))
+    for data in (v2.getvalue(), encode_member("npy", array), encode_member("npy", array)):
+        out = decode_member("a.npy", data)
+        assert np.array_equal(out, array) and not out.flags.writeable
+    with pytest.raises(ValueError):
+        decode_member("a.npy", encode_member("npy", array)[:20])

@@ -6,8 +6,10 @@ images (OpenCV's BGR order otherwise).
 
 from __future__ import annotations
 
+import functools
 import io
 import json
+import math
 
 import cv2
 import numpy as np
@@ -37,16 +39,33 @@ def decode_image(ext: str, data: bytes, rgb: bool = False) -> np.ndarray:
 
 def decode_npy(ext: str, data: bytes, rgb: bool = False) -> np.ndarray:
     """A read-only array over the bytes of a .npy file, without copying (object arrays refused)."""
-    f = io.BytesIO(data)
+    shape, fortran, dtype, offset = _npy_header(data[:_npy_header_end(data)])
+    if dtype.hasobject:
+        raise MemberError(f"member .{ext} holds Python objects (a pickle); refused")
+    count = math.prod(shape)  # 1 for a 0-d array
+    array = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+    return array.reshape(shape, order="F" if fortran else "C")
+
+
+def _npy_header_end(data: bytes) -> int:
+    """Where a .npy file's array data starts: magic (6), version (2), header length (2 bytes in
+    version 1, else 4) and the header. A malformed file fails in :func:`_npy_header`."""
+    if data[6:7] == b"\x01":
+        return 10 + int.from_bytes(data[8:10], "little")
+    return 12 + int.from_bytes(data[8:12], "little")
+
+
+@functools.lru_cache(maxsize=256)
+def _npy_header(prefix: bytes) -> tuple[tuple, bool, np.dtype, int]:
+    """(shape, Fortran order, dtype, data offset) parsed by numpy. The members of one field share
+    their header bytes, so the parse (numpy evaluates the header's dict literal) is done once per
+    field instead of per sample (BENCHMARKS.md, "Member decode")."""
+    f = io.BytesIO(prefix)
     version = np.lib.format.read_magic(f)
     read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
         np.lib.format.read_array_header_2_0
     shape, fortran, dtype = read_header(f)
-    if dtype.hasobject:
-        raise MemberError(f"member .{ext} holds Python objects (a pickle); refused")
-    count = int(np.prod(shape)) if shape else 1
-    array = np.frombuffer(data, dtype=dtype, count=count, offset=f.tell())
-    return array.reshape(shape, order="F" if fortran else "C")
+    return shape, fortran, dtype, f.tell()
 
 
 def decode_npz(ext: str, data: bytes, rgb: bool = False) -> dict[str, np.ndarray]:
