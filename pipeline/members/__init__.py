@@ -3,7 +3,7 @@
 A member's name is ``<field>.<ext>`` (``pano.jpg``, ``grd_dino.npy``, ``cvfm.npz``); its last
 extension picks the format. The read side is :mod:`pipeline.members.read`, the write side
 :mod:`pipeline.members.write`, image headers :mod:`pipeline.members.headers`. A new member format
-is one row of ``FORMATS`` (docs/architecture.md, "Add a member format").
+is one row of ``FORMATS`` (docs/architecture.md, "A shard member format").
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from pipeline.members import read, write
-from pipeline.members.read import MemberError, decode_image_into, image_shape
+from pipeline.members.read import MemberError, decode_image_into, image_shape, last_extension
 
 __all__ = ["FORMATS", "MemberError", "MemberFormat", "decode_image_into", "decode_member", "encode_member",
            "image_shape"]
@@ -41,7 +41,7 @@ PICKLES = ("pickle", "pkl", "pyd", "pth")  # refused by name: nothing in a shard
 
 def member_format(ext: str) -> MemberFormat:
     """The format of a member named ``<field>.<ext>`` (or of a bare extension)."""
-    last = ext.rsplit(".", 1)[-1]
+    last = last_extension(ext)
     if last in FORMATS:
         return FORMATS[last]
     if last in PICKLES:

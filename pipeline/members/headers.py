@@ -1,4 +1,4 @@
-"""JPEG and PNG headers: the one place their bytes are parsed (sizes, signatures, completeness).
+"""JPEG and PNG headers: the one place their bytes are parsed (signatures, end markers, sizes).
 
 Read without decoding a pixel, so a header that lies about its size costs no decoder memory. Used
 by the member read side (a batch slot's shape) and by the source-image reader (quarantine reasons).

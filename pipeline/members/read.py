@@ -25,6 +25,11 @@ class MemberError(UserError):
     """A member that does not decode as its extension says; the message names the member."""
 
 
+def last_extension(ext: str) -> str:
+    """``jpg`` for ``pano.jpg``: what picks a member's format."""
+    return ext.rsplit(".", 1)[-1]
+
+
 def decode_json(ext: str, data: bytes, rgb: bool = False) -> dict:
     return json.loads(data)
 
@@ -75,7 +80,7 @@ def decode_npz(ext: str, data: bytes, rgb: bool = False) -> dict[str, np.ndarray
 
 def image_shape(ext: str, data: bytes) -> tuple[int, int, int]:
     """(height, width, 3) of a jpg/png member from its header alone (what an RGB decode yields)."""
-    last = ext.rsplit(".", 1)[-1]
+    last = last_extension(ext)
     hw = jpeg_size(data) if last in ("jpg", "jpeg") else png_size(data) if last == "png" else None
     if hw is None:
         raise MemberError(f"member .{ext} has no readable image header")
@@ -92,7 +97,7 @@ def decode_image_into(ext: str, data: bytes, out: np.ndarray) -> np.ndarray:
     if shape != out.shape:
         raise MemberError(f"member .{ext} is {shape[1]} x {shape[0]}, expected {out.shape[1]} x {out.shape[0]} "
                           "like the rest of its batch")
-    if ext.rsplit(".", 1)[-1] in ("jpg", "jpeg"):
+    if last_extension(ext) in ("jpg", "jpeg"):
         try:
             simplejpeg.decode_jpeg(data, "RGB", buffer=out)
         except ValueError as e:
