@@ -23,7 +23,6 @@ from viewbridge.metrics import cvfm_scores, dense_scores
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
 
-pytestmark = pytest.mark.timeout(1200)  # the first test may train the shared wide model (about 5 min)
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 QUICK = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "quick.yaml")
 SMALL = ("shard_size=16", "pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3",
@@ -84,7 +83,7 @@ def test_vigor_trained_model_matches_better_than_untrained_on_cvfm(featured_cvfm
             grd = np.array([[r["grd_x"], r["grd_y"]] for r in rs])
             sat = np.array([[r["sat_x"], r["sat_y"]] for r in rs])
             assert (grd[:, 0] >= 0).all() and (grd[:, 0] < w).all() and (grd[:, 1] >= 0).all() and (grd[:, 1] < h).all()
-            assert (sat >= 0).all() and (sat <= 256).all()
+            assert (sat >= 0).all() and (sat < 256).all()
         predictions = {k: (np.array([[r["grd_x"], r["grd_y"]] for r in rs]),
                            np.array([[r["sat_x"], r["sat_y"]] for r in rs])) for k, rs in by_key.items()}
         scores[name] = cvfm_scores(pairs, predictions, 30)
@@ -112,6 +111,32 @@ def test_cli_predicts_evaluates_both_methods_and_draws(featured_cvfm, runs, tmp_
     run = subprocess.run([PIPELINE, "inspect", manifest, "--key", key, "--matches", str(tmp_path / "trained.parquet"),
                           "--out", str(tmp_path / "k.png")], capture_output=True, text=True)
     assert run.returncode == 0 and (tmp_path / "k.png").stat().st_size > 0, run.stderr
+
+
+def test_every_written_match_lies_inside_its_images_nadir_included(featured_cvfm, tmp_path):
+    """All 225 x 225 matches of the tiny grid (15 x 15 cells) of one pair, written by the CLI: the
+    camera's own cell (the centre, at a height below the camera) projects onto the nadir, y = H, which
+    float32 rounds up from the last float64 below H; every stored coordinate must index its image."""
+    manifest = str(featured_cvfm / "manifest.json")
+    run = subprocess.run([PIPELINE, "train", "--manifest", manifest, "--config", QUICK, "--set", "train.max_steps=1",
+                          "--out", str(tmp_path / "run")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    key = _keys(featured_cvfm)[0]
+    checkpoint = str(tmp_path / "run" / "last.pt")
+    run = subprocess.run([PIPELINE, "predict-matches", "--cvfm", manifest, "--checkpoint", checkpoint, "--key", key,
+                          "--n-matches", str(15**4), "--out", str(tmp_path / "all.parquet"),
+                          "--no-progress"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    table = pq.read_table(tmp_path / "all.parquet")
+    assert table.num_rows == 15**4 and table.schema.field("grd_y").type == "float"
+    meta = load_fields(manifest)[0][key]
+    (w, h), sat_size = meta[2], 256
+    cols = {c: table[c].to_numpy() for c in ("grd_x", "grd_y", "sat_x", "sat_y")}
+    assert (cols["grd_y"] > h - 0.5).sum() >= 225  # the nadir case is there: every match of the centre cell
+    for name, size in (("grd_x", w), ("grd_y", h), ("sat_x", sat_size), ("sat_y", sat_size)):
+        v = cols[name]
+        assert (v >= 0).all() and (v < size).all(), (name, float(v.min()), float(v.max()), size)
+        assert (np.floor(v).astype(int) <= size - 1).all()
 
 
 def test_fg2_variant_switches_off_the_surface_model_and_the_refiner(featured_cvfm, tmp_path):
@@ -233,9 +258,9 @@ def test_a_lifted_ground_cell_projects_onto_its_own_ray():
     points = matches.lifted_ground_points(ground, heights, bev_n, extent)
     far = np.linalg.norm(points[:, :2], axis=1) > 1
     rays = geometry.pano_pixel_to_ray(grd[far, 0], grd[far, 1], 512, 256)
-    np.testing.assert_allclose(rays * np.linalg.norm(points[far], axis=1)[:, None], points[far], atol=1e-9)
+    np.testing.assert_allclose(rays * np.linalg.norm(points[far], axis=1)[:, None], points[far], atol=1e-3)  # float32
     east, north = geometry.sat_pixel_to_enu(sat[:, 0], sat[:, 1], 100, 100, 0.25)
-    np.testing.assert_allclose(np.stack([east, north], 1), points[:, :2], atol=1e-9)
+    np.testing.assert_allclose(np.stack([east, north], 1), points[:, :2], atol=1e-4)
 
 
 def test_dense_cli_runs_depth_anything_on_the_stored_panoramas(featured_cvfm, runs, tiny_models, tmp_path):

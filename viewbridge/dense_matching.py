@@ -63,6 +63,7 @@ def dense_field(depth_rel: np.ndarray, scale: float, r: np.ndarray, t: np.ndarra
     q = geometry.pano_points(x, y, depth, pano_wh[0], pano_wh[1])[..., :2]  # camera frame (east, north)
     p = np.einsum("ji,...j->...i", np.asarray(r, np.float64), q - np.asarray(t, np.float64))
     sx, sy = geometry.enu_to_sat_pixel(p[..., 0], p[..., 1], sat_size / 2, sat_size / 2, gsd)
+    sx, sy = sx.astype(geometry.STORED_PIXEL_DTYPE), sy.astype(geometry.STORED_PIXEL_DTYPE)  # tested as stored
     with np.errstate(invalid="ignore"):
         keep = (depth <= max_depth_m) & (sx >= 0) & (sx < sat_size) & (sy >= 0) & (sy < sat_size)
-    return np.where(keep[..., None], np.stack([sx, sy], -1), np.nan).astype(np.float32)
+    return np.where(keep[..., None], np.stack([sx, sy], -1), np.nan).astype(geometry.STORED_PIXEL_DTYPE)

@@ -82,6 +82,23 @@ def ray_to_pano_pixel(enu: np.ndarray, width: int, height: int, yaw_deg: float =
     return angles_to_pano_pixel(*ray_to_angles(enu), width, height, yaw_deg)
 
 
+STORED_PIXEL_DTYPE = np.float32  # pixel coordinates as files store them (match Parquet, dense npz)
+
+
+def stored_pixel(value: ArrayLike, size: int, wrap: bool = False) -> np.ndarray:
+    """Pixel coordinates cast to the stored dtype and kept in ``[0, size)`` in that dtype.
+
+    A float64 value just below ``size`` can round up to ``size`` in float32 (255.99999999999997 ->
+    256.0), which lies outside the image and makes ``floor(v)`` index past its end. Panorama
+    columns (``wrap``) wrap such a value to 0; other coordinates become the last float32 below ``size``.
+    """
+    v = np.asarray(value, dtype=STORED_PIXEL_DTYPE)
+    top = STORED_PIXEL_DTYPE(size)
+    if wrap:
+        v = np.where(v >= top, v - top, v)
+    return np.minimum(v, np.nextafter(top, STORED_PIXEL_DTYPE(0)))
+
+
 def wrap_degrees(angle: ArrayLike) -> ArrayLike:
     """Wrap angles to [-180, 180)."""
     return np.mod(np.asarray(angle) + 180.0, 360.0) - 180.0

@@ -61,7 +61,8 @@ def pixel_pairs(ground: np.ndarray, satellite: np.ndarray, height_m: np.ndarray,
     """(ground pixels (K, 2) in the stored panorama, satellite pixels (K, 2) in the stored crop)."""
     points = lifted_ground_points(ground, height_m, bev_n, extent_m)
     gx, gy = geometry.ray_to_pano_pixel(points, pano_wh[0], pano_wh[1])  # camera frame: centre column forward
-    gy = np.minimum(gy, np.nextafter(pano_wh[1], 0))  # the nadir (the camera's own cell, below it) is y = H: bottom row
+    # the nadir (the camera's own cell, below it) is y = H: it goes to the bottom row, in the stored dtype
+    ground_xy = np.stack([geometry.stored_pixel(gx, pano_wh[0], wrap=True), geometry.stored_pixel(gy, pano_wh[1])], 1)
     grid = geometry.bev_grid(bev_n, extent_m).reshape(-1, 2)
     sx, sy = geometry.enu_to_sat_pixel(grid[satellite, 0], grid[satellite, 1], sat_size / 2, sat_size / 2, gsd)
-    return np.stack([gx, gy], 1), np.stack([sx, sy], 1)
+    return ground_xy, np.stack([geometry.stored_pixel(sx, sat_size), geometry.stored_pixel(sy, sat_size)], 1)
