@@ -16,7 +16,6 @@ from tests.conftest import WIDE
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.timeout(1200)  # world, training and evaluation: about 360 s here (the suite: 600 s)
 def test_wide_config_halves_the_crop_centre_error_on_held_out_panoramas(learning_dataset, wide_model):
     manifest = str(learning_dataset / "manifest.json")
     cfg = train_config(WIDE, ())
