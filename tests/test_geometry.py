@@ -154,8 +154,8 @@ def test_stored_pixels_stay_inside_the_image_in_float32():
     """float64 values a hair below the size round up to it in float32: kept inside, columns wrapped."""
     below = np.nextafter(256.0, 0.0)
     assert np.float32(below) == 256.0  # the trap
-    y = geometry.stored_pixel([below, 256.0, 0.0, 17.25], 256)
+    y = g.stored_pixel([below, 256.0, 0.0, 17.25], 256)
     assert y.dtype == np.float32 and (y < 256).all() and y[0] == y[1] == np.nextafter(np.float32(256), np.float32(0))
     assert y[3] == 17.25
-    x = geometry.stored_pixel([np.nextafter(512.0, 0.0), 3.5], 512, wrap=True)
+    x = g.stored_pixel([np.nextafter(512.0, 0.0), 3.5], 512, wrap=True)
     assert list(x) == [0.0, 3.5]
