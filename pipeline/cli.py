@@ -368,12 +368,14 @@ def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tupl
 @click.option("--variant", type=click.Choice(["viewbridge", "fg2"]), default="viewbridge", show_default=True,
               help="fg2: the baseline of the paper's tables, FG2's model (max-confidence height layer, no "
                    "SimRefiner, no height loss) trained by the same recipe.")
-def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant) -> None:
+@click.option("--allow-other-dataset", is_flag=True,
+              help="Resume OUT/last.pt although it was trained on another dataset (another manifest sha256).")
+def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant, allow_other_dataset) -> None:
     """Train ViewBridge from streamed shards (DDP under torchrun; exact resume from OUT/last.pt)."""
     from pipeline.training import run_train, train_config
 
     cfg = train_config(config_path, (*VARIANTS[variant], *online_backbone(overrides, dinov2_path)))
-    metrics = run_train(manifest, split, cfg, out, log=click.echo)
+    metrics = run_train(manifest, split, cfg, out, log=click.echo, allow_other_dataset=allow_other_dataset)
     click.echo(f"train: done -> {out}/last.pt, log {out}/train_log.csv, plot {out}/loss.png {metrics}")
 
 

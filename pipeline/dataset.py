@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from pipeline.manifest import load_manifest, shard_url, table_url
+from pipeline.manifest import read_manifest, shard_url, table_url
 from pipeline.remote import read_parquet
 
 
@@ -17,6 +17,7 @@ from pipeline.remote import read_parquet
 class Dataset:
     url: str  # the manifest's URL: shard and table paths resolve against it
     manifest: dict
+    sha256: str = ""  # of the manifest's bytes: the dataset's identity in checkpoints and results
 
     @property
     def kind(self) -> str:
@@ -57,4 +58,4 @@ def open_dataset(source: str | Dataset, allow_unsafe: bool = False) -> Dataset:
     """A :class:`Dataset` for a manifest URL (read and checked now), or ``source`` itself."""
     if isinstance(source, Dataset):
         return source
-    return Dataset(source, load_manifest(source, allow_unsafe=allow_unsafe))
+    return Dataset(source, *read_manifest(source, allow_unsafe=allow_unsafe))

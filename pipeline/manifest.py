@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections import Counter
 from pathlib import Path
@@ -128,6 +129,12 @@ def load_manifest(url: str, allow_unsafe: bool = False) -> dict:
     Shard URLs must be relative to the manifest and stay inside its folder (no ``pipe:``, no
     absolute paths, no ``..``) unless ``allow_unsafe``.
     """
+    return read_manifest(url, allow_unsafe)[0]
+
+
+def read_manifest(url: str, allow_unsafe: bool = False) -> tuple[dict, str]:
+    """(the checked manifest, the sha256 of its bytes): :func:`load_manifest` with the digest that
+    checkpoints and result files record as the dataset's identity."""
     try:
         raw = read_url(url, max_bytes=MAX_MANIFEST_BYTES)
         if len(raw) > MAX_MANIFEST_BYTES:
@@ -156,7 +163,7 @@ def load_manifest(url: str, allow_unsafe: bool = False) -> dict:
         for value in tables.values():
             check_relative_url(str(value), url)
     validate(checked, url)
-    return manifest
+    return manifest, hashlib.sha256(raw).hexdigest()
 
 
 def validate(manifest: dict, url: str = "manifest") -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -86,7 +85,7 @@ def model_inputs(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields,
     return OnlineFeatures(loader, cfg["backbone"], "cuda" if torch.cuda.is_available() else "cpu")
 
 
-def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> dict:
+def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print, allow_other_dataset: bool = False) -> dict:
     keep_freed_memory()
     dataset = open_dataset(manifest_url)  # read once; every stream below reuses it
     fields = check_inputs(dataset.manifest, split, cfg)
@@ -101,10 +100,8 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print) -> 
     if val_split == "auto":
         val_split = split.replace("/train", "/val")
     val = model_inputs(dataset, val_split, cfg, False, fields) if val_split not in (split, "none") else None
-    Path(out).mkdir(parents=True, exist_ok=True)
-    (Path(out) / "config.json").write_text(json.dumps({"manifest": manifest_url, "split": split, **cfg},
-                                                      indent=1))
-    return train(tc, loader, out, val, log=log)
+    return train(tc, loader, out, val, log=log, dataset={"url": manifest_url, "sha256": dataset.sha256},
+                 allow_other_dataset=allow_other_dataset, run_config={"manifest": manifest_url, "split": split, **cfg})
 
 
 def token_width(dataset: Dataset) -> int:

@@ -19,6 +19,7 @@ from pipeline.stream import pose_labels
 from pipeline.training import run_train, train_config
 from tests.conftest import WIDE, run_source, synth_world
 from viewbridge import dense_matching, geometry, matches
+from viewbridge.checkpoint import load_checkpoint, save_checkpoint
 from viewbridge.metrics import cvfm_scores, dense_scores
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
@@ -144,7 +145,7 @@ def test_fg2_variant_switches_off_the_surface_model_and_the_refiner(featured_cvf
                           "--variant", "fg2", "--set", "train.max_steps=2", "--out", str(tmp_path)],
                          capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
-    cfg = torch.load(tmp_path / "last.pt", weights_only=False)["model_config"]
+    cfg = load_checkpoint(tmp_path / "last.pt")[1]["model_config"]
     assert (cfg["surface"], cfg["refiner"]) == ("max", False)
 
 
@@ -224,7 +225,7 @@ def test_bad_prediction_inputs_fail_before_any_work(featured_cvfm, world, runs, 
     narrow = ViewBridge(ModelConfig(bev_n=9, layers=1, d_model=16, heads=2, points=2, desc_dim=16, feature_dim=12,
                                     refiner_channels=2, refiner_hidden=32, matches=64))
     from dataclasses import asdict
-    torch.save({"model": narrow.state_dict(), "model_config": asdict(narrow.cfg)}, tmp_path / "narrow.pt")
+    save_checkpoint(tmp_path / "narrow.pt", {"model": narrow.state_dict()}, {"model_config": asdict(narrow.cfg)})
     with pytest.raises(PredictionError, match="12-channel features but the features here have"):
         predict(manifest, str(tmp_path / "narrow.pt"), PredictOptions(), progress=False)
     plain = tmp_path / "plain"

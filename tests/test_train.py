@@ -14,7 +14,8 @@ import torch
 from pipeline.stream import StreamError, open_stream
 from pipeline.training import run_evaluate, run_train, train_config
 from tests.conftest import model_config, run_prepare
-from viewbridge.train import CheckpointError, TrainConfig, TrainConfigError, learning_rate
+from viewbridge.checkpoint import CheckpointError, load_checkpoint
+from viewbridge.train import TrainConfig, TrainConfigError, learning_rate
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 TINY = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.yaml")
@@ -28,7 +29,7 @@ def featured(vigor_world, tiny_models, tmp_path_factory):
 
 
 def _weights(run: Path) -> dict:
-    return torch.load(run / "last.pt", weights_only=False)["model"]
+    return load_checkpoint(run / "last.pt")[0]["model"]
 
 
 def test_resume_continues_to_the_same_weights(featured, tmp_path):
@@ -265,5 +266,5 @@ def test_torchrun_splits_the_global_batch_between_ranks(featured, tmp_path):
     run_train(manifest, "same_area/train", train_config(TINY, steps), tmp_path / "one", log=lambda *_: None)
     one, ddp = _steps_per_epoch(tmp_path / "one"), _steps_per_epoch(tmp_path / "ddp")
     assert ddp == one and len(one) == 3 and min(one.values()) >= 2, (ddp, one)
-    ckpt = torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)
-    assert (ckpt["epoch"], ckpt["step"]) == (3, sum(one.values()))
+    _, meta = load_checkpoint(tmp_path / "ddp" / "last.pt")
+    assert (meta["epoch"], meta["step"]) == (3, sum(one.values()))

@@ -7,6 +7,7 @@ Loaders are duck-typed (iterable of batch dicts with ``set_epoch``, ``state_dict
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import time
@@ -17,6 +18,8 @@ import numpy as np
 import torch
 
 from viewbridge.batch import batch_to
+from viewbridge.checkpoint import CheckpointError, load_checkpoint
+from viewbridge.checkpoint import save_checkpoint as write_checkpoint
 from viewbridge.errors import UserError
 from viewbridge.evaluate import evaluate_loader
 from viewbridge.losses import height_loss, matching_loss, vce_loss
@@ -58,10 +61,6 @@ class TrainConfig:
             raise TrainConfigError(f"train.match_anchors={self.match_anchors!r}: expected matches or uniform")
         if self.lr_schedule == "cosine" and not self.max_steps:
             raise TrainConfigError("train.lr_schedule=cosine decays to 0 at train.max_steps: set train.max_steps")
-
-
-class CheckpointError(UserError):
-    pass
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
@@ -132,29 +131,45 @@ def _distributed() -> tuple[int, int]:
 
 
 def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, epoch: int, step: int, loader,
-                    generator) -> None:
+                    generator, dataset: dict | None = None) -> None:
+    """Tensors through ``torch.save``, everything else as JSON (viewbridge.checkpoint)."""
     core = model.module if hasattr(model, "module") else model
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"model": core.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
-                "stream": loader.state_dict(), "generator": generator.get_state(),
-                "torch_rng": torch.get_rng_state(), "model_config": asdict(cfg.model),
-                "model_hash": cfg.model.hash(), "train_config": {k: v for k, v in asdict(cfg).items()
-                                                                 if k != "model"}}, tmp)
-    os.replace(tmp, path)
+    tensors = {"model": core.state_dict(), "optimizer": opt.state_dict(), "generator": generator.get_state(),
+               "torch_rng": torch.get_rng_state()}
+    meta = {"epoch": epoch, "step": step, "stream": loader.state_dict(), "model_config": asdict(cfg.model),
+            "model_hash": cfg.model.hash(), "train_config": {k: v for k, v in asdict(cfg).items() if k != "model"},
+            "dataset": dataset or {}}
+    write_checkpoint(path, tensors, meta)
 
 
 def load_model(path: str | Path, device: str = "cpu") -> tuple[ViewBridge, ModelConfig]:
     """A trained model from a checkpoint, with the config it was trained with."""
-    ckpt = torch.load(path, map_location=device, weights_only=False)
-    cfg = ModelConfig(**ckpt["model_config"])
-    model = ViewBridge(cfg).to(device)
-    model.load_state_dict(ckpt["model"])
+    tensors, meta = load_checkpoint(path, device)
+    try:
+        cfg = ModelConfig(**meta["model_config"])
+        model = ViewBridge(cfg).to(device)
+        model.load_state_dict(tensors["model"])
+    except (KeyError, TypeError, RuntimeError) as err:
+        raise CheckpointError(f"{path}: its model does not load ({str(err).splitlines()[0][:160]})") from None
     return model.eval(), cfg
 
 
+def check_same_dataset(path: Path, meta: dict, dataset: dict | None, allow_other: bool) -> None:
+    """Refuse to resume a run on another dataset than the one it was trained on, unless allowed."""
+    before, now = meta.get("dataset") or {}, dataset or {}
+    if allow_other or not before.get("sha256") or not now.get("sha256") or before["sha256"] == now["sha256"]:
+        return
+    raise CheckpointError(f"{path}: this run was trained on {before.get('url')} (manifest sha256 "
+                          f"{before['sha256'][:12]}), not on {now.get('url')} ({now['sha256'][:12]}); use another "
+                          "--out, or pass --allow-other-dataset to go on training on this one")
+
+
 def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device: str | None = None,
-          log=print) -> dict:
-    """Train (or resume from ``out_dir/last.pt``) and return the final metrics."""
+          log=print, dataset: dict | None = None, allow_other_dataset: bool = False,
+          run_config: dict | None = None) -> dict:
+    """Train (or resume from ``out_dir/last.pt``) and return the final metrics. ``dataset``: the
+    manifest's ``url`` and ``sha256``, recorded in every checkpoint and checked on resume;
+    ``run_config`` is written to ``out_dir/config.json`` once the resume checks have passed."""
     out = Path(out_dir)
     rank, world = _distributed()
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -166,22 +181,25 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
     epoch, step = 0, 0
     ckpt_path = out / "last.pt"
     if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
-        if ckpt["model_hash"] != cfg.model.hash():
+        ckpt, meta = load_checkpoint(ckpt_path, device)
+        if meta.get("model_hash") != cfg.model.hash():
             raise CheckpointError(f"{ckpt_path}: made with another model config "
-                                  f"({ckpt['model_config']}); use another --out or the same config")
+                                  f"({meta.get('model_config')}); use another --out or the same config")
+        check_same_dataset(ckpt_path, meta, dataset, allow_other_dataset)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         generator.set_state(ckpt["generator"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        epoch, step = ckpt["epoch"], ckpt["step"]
-        loader.load_state_dict(ckpt["stream"])
+        torch.set_rng_state(ckpt["torch_rng"].cpu())
+        epoch, step = meta["epoch"], meta["step"]
+        loader.load_state_dict(meta["stream"])
         log(f"resumed from {ckpt_path}: epoch {epoch}, step {step}")
     else:
         loader.set_epoch(epoch)
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model)
     out.mkdir(parents=True, exist_ok=True)
+    if run_config is not None and rank == 0:
+        (out / "config.json").write_text(json.dumps(run_config, indent=1))
     amp = device.startswith("cuda")
     log_file = out / "train_log.csv"
     fields = ["step", "epoch", "loss", "vce", "match", "height", "lr", "seconds"]
@@ -204,15 +222,15 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
                                                             for k in fields[2:6]]
                                            + [lr, f"{time.perf_counter() - start:.1f}"])
             if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and rank == 0:
-                save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator)
+                save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset)
             if cfg.max_steps and step >= cfg.max_steps:
                 if rank == 0:
-                    save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator)
+                    save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset)
                 return _finish(out, metrics, rank)
         epoch += 1
         loader.set_epoch(epoch)
         if rank == 0:
-            save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator)
+            save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset)
         if val_loader is not None and rank == 0:
             core = model.module if hasattr(model, "module") else model
             records = evaluate_loader(core, val_loader, device, known_orientation=cfg.known_orientation)
