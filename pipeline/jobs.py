@@ -152,7 +152,7 @@ def dask_client(workers: int, scheduler: str | None):
             yield client
         return
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      dashboard_address=":0" if _has_bokeh() else None,
+                      dashboard_address="127.0.0.1:0" if _has_bokeh() else None,  # never every interface
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         client.run(warm_worker)
         yield client

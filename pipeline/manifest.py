@@ -11,7 +11,7 @@ import jsonschema
 
 import pipeline
 from pipeline.records import SPLIT_NAMES
-from pipeline.remote import check_relative_url, read_url
+from pipeline.remote import NotRegularFileError, RemoteReadError, check_relative_url, read_url
 from viewbridge.errors import UserError
 
 FORMAT = "viewbridge-shards/1"
@@ -143,6 +143,8 @@ def read_manifest(url: str, allow_unsafe: bool = False) -> tuple[dict, str]:
     except FileNotFoundError:
         raise ManifestError(f"{url}: manifest not found (a dataset exists only once its "
                             "manifest.json is written)") from None
+    except (RemoteReadError, NotRegularFileError) as err:  # after every retry; a FIFO or device
+        raise ManifestError(f"{url}: manifest could not be read ({err})") from None
     except ValueError as err:  # bad JSON, bad UTF-8
         raise ManifestError(f"{url}: not valid JSON ({str(err).splitlines()[0][:200]})") from None
     except RecursionError:

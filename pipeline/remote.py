@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import http.client
 import os
 import posixpath
+import random
+import stat
 import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from email.utils import parsedate_to_datetime
 from pathlib import Path
 from urllib.parse import unquote
 
@@ -14,15 +22,111 @@ import fsspec
 from pipeline.atomic import write_bytes_atomic
 from viewbridge.errors import UserError
 
-TRANSIENT = (OSError, TimeoutError, ConnectionError)
 PERMANENT = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)  # retrying cannot help
+PERMANENT_ERRNO = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.ENAMETOOLONG})
+RETRY_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})  # HTTP statuses worth another try
+
+
+@dataclass(frozen=True)
+class NetworkPolicy:
+    """Timeouts and retries of every remote read (manifests, tables, shards, source files).
+
+    Environment overrides: ``VIEWBRIDGE_RETRIES`` (attempts), ``VIEWBRIDGE_TIMEOUT`` (seconds a
+    connect or a read may wait without a byte: a stalled server is abandoned after that), and
+    ``VIEWBRIDGE_RETRY_DELAY`` (the first backoff, doubled each try, with full jitter).
+    """
+
+    attempts: int = 5
+    timeout: float = 60.0
+    base_delay: float = 0.5
+    max_delay: float = 30.0  # a longer Retry-After is cut to this
+
+    @classmethod
+    def from_env(cls) -> NetworkPolicy:
+        env = os.environ
+        return cls(attempts=max(1, int(env.get("VIEWBRIDGE_RETRIES", cls.attempts))),
+                   timeout=float(env.get("VIEWBRIDGE_TIMEOUT", cls.timeout)),
+                   base_delay=float(env.get("VIEWBRIDGE_RETRY_DELAY", cls.base_delay)))
+
+    def delay(self, attempt: int, retry_after: float | None) -> float:
+        """Seconds to wait before try ``attempt + 1``: the server's Retry-After, else exponential backoff
+        with full jitter."""
+        if retry_after is not None:
+            return min(max(retry_after, 0.0), self.max_delay)
+        return random.uniform(0, min(self.base_delay * 2**attempt, self.max_delay))
+
+
+class ShortBodyError(ConnectionError):
+    """A response body that ended before its Content-Length (a dropped connection)."""
+
+
+class RemoteReadError(UserError):
+    """A read that kept failing (after every retry) or that the server refused for good."""
+
+
+def _http_status(err: BaseException) -> int | None:
+    status = getattr(err, "code", None) if isinstance(err, urllib.error.HTTPError) else getattr(err, "status", None)
+    return status if isinstance(status, int) else None
+
+
+def _retry_after(err: BaseException) -> float | None:
+    headers = getattr(err, "headers", None) or {}
+    value = headers.get("Retry-After") if hasattr(headers, "get") else None
+    if value is None:
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        try:
+            return parsedate_to_datetime(value).timestamp() - time.time()
+        except (TypeError, ValueError):
+            return None
+
+
+def _is_transient(err: BaseException) -> bool:
+    """Worth another try: a retryable HTTP status, a reset or dropped connection, a short body, a timeout."""
+    if isinstance(err, PERMANENT) or (isinstance(err, OSError) and err.errno in PERMANENT_ERRNO):
+        return False
+    status = _http_status(err)
+    if status is not None:
+        return status in RETRY_STATUS or status >= 500
+    return isinstance(err, (OSError, TimeoutError, ConnectionError, http.client.HTTPException))
+
+
+def _describe(err: BaseException) -> str:
+    status = _http_status(err)
+    if status is not None:
+        return f"HTTP {status} {getattr(err, 'reason', '') or getattr(err, 'message', '')}".strip()
+    text = str(err).splitlines()[0][:200] if str(err) else ""
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def with_retries(fn, what: str, policy: NetworkPolicy | None = None):
+    """Call ``fn``, retrying transient failures (429 / 5xx, resets, timeouts, short bodies) with
+    exponential backoff and jitter, honouring Retry-After; after the last try, or on a status that
+    retrying cannot change, one :class:`RemoteReadError` line naming ``what`` and the status."""
+    policy = policy or NetworkPolicy.from_env()
+    for attempt in range(policy.attempts):
+        try:
+            return fn()
+        except PERMANENT:
+            raise
+        except Exception as err:  # noqa: BLE001 - sorted into transient and permanent below
+            if not _is_transient(err):
+                if _http_status(err) is not None:
+                    raise RemoteReadError(f"{what}: {_describe(err)}") from None
+                raise
+            if attempt == policy.attempts - 1:
+                raise RemoteReadError(f"{what}: failed after {policy.attempts} attempts: {_describe(err)}") from None
+            time.sleep(policy.delay(attempt, _retry_after(err)))
+    raise AssertionError("unreachable")
 
 
 class UnsafeManifestError(UserError):
     """A manifest names something other than data (a command, a path outside the dataset)."""
 
 
-class ShardChecksumError(IOError):
+class ShardChecksumError(UserError):
     """A shard's bytes do not match its manifest entry."""
 
 
@@ -64,42 +168,87 @@ def check_inside(url: str, manifest_url: str) -> None:
                                   f"folder {root} (a symlink out of it); refused")
 
 
-def with_retries(fn, what: str, attempts: int = 4, base_delay: float = 0.2):
-    """Call ``fn`` retrying transient I/O errors with exponential backoff."""
-    for attempt in range(attempts):
-        try:
-            return fn()
-        except PERMANENT:
-            raise
-        except TRANSIENT as err:
-            if attempt == attempts - 1:
-                raise OSError(f"{what}: failed after {attempts} attempts: {err}") from err
-            time.sleep(base_delay * 2**attempt)
-    raise AssertionError("unreachable")
-
-
 def read_url(url: str, max_bytes: int | None = None) -> bytes:
     """The bytes at ``url``; with ``max_bytes`` at most that many plus one are read, so a body
-    that never ends (an endless device, a lying server) costs bounded memory."""
-    # HTTP bodies are streamed (block_size=0): a ranged read fails on servers without Range support
-    # (python -m http.server), and one stream beats many 4 MB range requests for a shard
-    options = {"block_size": 0} if url.startswith(("http://", "https://")) else {}
+    that never ends (an endless device, a lying server) costs bounded memory. Local paths must be
+    regular files (a FIFO or a device named like a dataset file would block or never end).
+    HTTP(S) is read with the standard library under :class:`NetworkPolicy`'s timeout (a stalled
+    body is abandoned, a short one detected); other schemes through fsspec. Both retry."""
+    check_regular(url)
+    policy = NetworkPolicy.from_env()
+    if url.startswith(("http://", "https://")):
+        return with_retries(lambda: _read_http(url, max_bytes, policy.timeout), url, policy)
 
     def once() -> bytes:
-        with fsspec.open(url, "rb", **options) as f:
-            if max_bytes is None:
-                return f.read()
-            chunks, size = [], 0
-            while size <= max_bytes and (chunk := f.read(min(1 << 22, max_bytes + 1 - size))):
-                chunks.append(chunk)
-                size += len(chunk)
-            return b"".join(chunks)
+        with fsspec.open(url, "rb") as f:
+            return _read_bounded(f, max_bytes)
 
-    return with_retries(once, url)
+    return with_retries(once, url, policy)
+
+
+def _read_bounded(f, max_bytes: int | None) -> bytes:
+    if max_bytes is None:
+        return f.read()
+    chunks, size = [], 0
+    while size <= max_bytes and (chunk := f.read(min(1 << 22, max_bytes + 1 - size))):
+        chunks.append(chunk)
+        size += len(chunk)
+    return b"".join(chunks)
+
+
+def _read_http(url: str, max_bytes: int | None, timeout: float) -> bytes:
+    """One GET: 404 / 410 are FileNotFoundError, other error statuses raise HTTPError (with the
+    server's headers, for Retry-After), a body shorter than its Content-Length ShortBodyError."""
+    request = urllib.request.Request(url, headers={"User-Agent": "viewbridge"})
+    try:
+        response = urllib.request.urlopen(request, timeout=timeout)  # noqa: S310 - http(s) only, checked above
+    except urllib.error.HTTPError as err:
+        err.close()
+        if err.code in (404, 410):
+            raise FileNotFoundError(f"{url}: HTTP {err.code}") from None
+        raise
+    with response:
+        data = _read_bounded(response, max_bytes)
+        length = response.headers.get("Content-Length")
+    if length is not None and length.isdigit() and len(data) < int(length) and (
+            max_bytes is None or len(data) <= max_bytes):
+        raise ShortBodyError(f"{len(data)} of the {length} bytes its Content-Length announces")
+    return data
+
+
+class NotRegularFileError(UserError):
+    """A local path that is not a regular file (a FIFO, a device, a socket)."""
+
+
+def check_regular(url: str) -> None:
+    """Refuse a local path that exists and is not a regular file (checked before opening it: opening
+    a FIFO blocks until a writer appears)."""
+    if not is_local(url):
+        return
+    try:
+        mode = os.stat(local_path(url)).st_mode
+    except OSError:
+        return  # missing: the open reports it as usual
+    if stat.S_ISDIR(mode):
+        raise IsADirectoryError(errno.EISDIR, "a folder, not a file", url)
+    if not stat.S_ISREG(mode):
+        raise NotRegularFileError(f"{url}: not a regular file (a FIFO, device or socket); refused")
 
 
 def is_local(url: str) -> bool:
     return "://" not in url or url.startswith("file://")
+
+
+_VERIFIED: dict[str, tuple[int, int, int]] = {}  # cache files hashed in this process -> their signature
+
+
+def _file_signature(path: Path) -> tuple[int, int, int]:
+    st = path.stat()
+    return st.st_size, st.st_ino, st.st_mtime_ns
+
+
+def _remember(path: Path) -> None:
+    _VERIFIED[str(path)] = _file_signature(path)
 
 
 class ShardCache:
@@ -114,14 +263,31 @@ class ShardCache:
         return self.folder / f"{sha256}.tar"
 
     def get(self, url: str, sha256: str, nbytes: int) -> Path:
+        """The cached copy of the shard at ``url``, fetched and verified when absent. A copy is
+        re-hashed on its first use in this process and whenever its size, inode or mtime changed
+        since (a copy changed in place, same size, is fetched again, never used)."""
         path = self.path(sha256)
-        if path.is_file() and path.stat().st_size == nbytes:
+        if path.is_file() and self._intact(path, sha256, nbytes):
             os.utime(path)
+            _remember(path)
             return path
         data = fetch_verified(url, sha256, nbytes)
         write_bytes_atomic(path, data)
+        _remember(path)
         self.evict(keep=path)
         return path
+
+    @staticmethod
+    def _intact(path: Path, sha256: str, nbytes: int) -> bool:
+        if _VERIFIED.get(str(path)) == _file_signature(path):
+            return True
+        if path.stat().st_size != nbytes:
+            return False
+        digest = hashlib.sha256()
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 22):
+                digest.update(chunk)
+        return digest.hexdigest() == sha256
 
     def evict(self, keep: Path) -> None:
         if self.max_bytes is None:

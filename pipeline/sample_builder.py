@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import fsspec
-
 from pipeline import source_images
 from pipeline.depth import PRESETS, decode_depth
 from pipeline.members import encode_member
 from pipeline.records import BadInput, QuarantineRow, Sample
+from pipeline.remote import NotRegularFileError, RemoteReadError, read_url
 from pipeline.stages import cvfm
 from pipeline.stages.panorama import align_panorama, residual_yaw
 from pipeline.stages.satellite import crop_geometry, warp_crop
@@ -17,18 +16,20 @@ MAX_INPUT_BYTES = 256 << 20  # a raw image or label side file larger than this i
 
 
 def read_bytes(path: str, max_bytes: int = MAX_INPUT_BYTES) -> bytes:
-    """The file's bytes; a missing, unreadable or oversized file (an endless device behind a name)
-    becomes BadInput after reading at most ``max_bytes`` + 1 bytes."""
+    """The file's bytes, transient failures retried (pipeline.remote); a missing, unreadable,
+    irregular (FIFO, device) or oversized file becomes BadInput after reading at most
+    ``max_bytes`` + 1 bytes."""
     try:
-        with fsspec.open(path, "rb") as f:
-            data = f.read(max_bytes + 1)
-        if len(data) > max_bytes:
-            raise BadInput("bad_size", f"{path}: larger than {max_bytes} bytes; not a dataset file")
-        return data
+        data = read_url(path, max_bytes=max_bytes)
     except FileNotFoundError:
         raise BadInput("missing_file", f"{path}: file not found") from None
-    except OSError as err:
+    except NotRegularFileError as err:
+        raise BadInput("not_a_file", str(err)) from None
+    except (OSError, RemoteReadError) as err:
         raise BadInput("read_error", f"{path}: {err}") from None
+    if len(data) > max_bytes:
+        raise BadInput("bad_size", f"{path}: larger than {max_bytes} bytes; not a dataset file")
+    return data
 
 
 def build_members(sample: Sample, config: dict, with_images: bool = True

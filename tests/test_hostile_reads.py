@@ -131,21 +131,25 @@ def test_stream_arguments_say_what_is_allowed(small_dataset, kwargs, allowed):
 
 
 def test_endless_inputs_behind_file_names_are_refused(world_copy, tmp_path):
-    """A panorama that is an endless device is quarantined (bad_size) and the job completes; a
-    manifest that is one is a one-line error."""
+    """A panorama that is an endless device, and one that is a FIFO (opening it would wait for a
+    writer for ever), are quarantined (not_a_file) before a byte is read, and the job completes; a
+    manifest that is a device is a one-line error."""
     import pyarrow.parquet as pq
 
     from tests.conftest import run_prepare
 
-    pano = sorted((world_copy / "Chicago" / "panorama").iterdir())[0]
-    pano.unlink()
-    os.symlink("/dev/zero", pano)
+    device, fifo = sorted((world_copy / "Chicago" / "panorama").iterdir())[:2]
+    for p in (device, fifo):
+        p.unlink()
+    os.symlink("/dev/zero", device)
+    os.mkfifo(fifo)
     result = run_prepare(world_copy, tmp_path / "out")
-    rows = pq.read_table(tmp_path / "out" / "quarantine.parquet").to_pylist()
-    assert [r["reason"] for r in rows] == ["bad_size"] and pano.name in rows[0]["detail"]
-    assert result.counts["written"] == 31 and result.manifest_path is not None
+    rows = sorted(pq.read_table(tmp_path / "out" / "quarantine.parquet").to_pylist(), key=lambda r: r["detail"])
+    assert [r["reason"] for r in rows] == ["not_a_file"] * 2
+    assert device.name in rows[0]["detail"] and fifo.name in rows[1]["detail"]
+    assert result.counts["written"] == 30 and result.manifest_path is not None
     os.symlink("/dev/zero", tmp_path / "manifest.json")
-    with pytest.raises(ManifestError, match="not a manifest"):
+    with pytest.raises(ManifestError, match="not a regular file"):
         load_manifest(str(tmp_path / "manifest.json"))
 
 
