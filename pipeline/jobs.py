@@ -151,7 +151,7 @@ def dask_client(workers: int, scheduler: str | None):
             client.run(warm_worker)
             yield client
         return
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address="127.0.0.1:0" if _has_bokeh() else None,  # never every interface
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         client.run(warm_worker)

@@ -14,6 +14,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from pipeline.atomic import atomic_write, write_bytes_atomic
+from viewbridge.errors import UserError
 
 TAR_MTIME = 0
 TAR_HEADER = 512  # bytes of one tar member header; each member is padded to a multiple of 512
@@ -83,6 +84,10 @@ def read_json_object(path: Path) -> dict | None:
     return obj if isinstance(obj, dict) else None
 
 
+class DuplicateMemberError(UserError):
+    """A tar that holds one sample's member twice."""
+
+
 def split_member(name: str) -> tuple[str, str]:
     """('key', 'ext') of a member name; the key is everything before the first dot."""
     key, _, ext = name.partition(".")
@@ -113,6 +118,9 @@ def iter_samples(fileobj, url: str = "", select=None) -> Iterator[tuple[str, dic
                 if sample:
                     yield key, sample
                 key, sample = k, {}
-            sample[ext] = tar.extractfile(info).read()
+            if ext in sample:
+                raise DuplicateMemberError(f"{url or 'tar'}: member {info.name!r} appears twice (webdataset "
+                                           "refuses such a tar: which copy a reader keeps is undefined)")
+            sample[ext] = tar.extractfile(info).read()  # ReadError when the member runs past the end
         if sample:
             yield key, sample

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import hashlib
 import io
+import posixpath
+import tarfile
 from dataclasses import dataclass, field
 
 from tqdm import tqdm
 
 from pipeline.dataset import Dataset, open_dataset
-from pipeline.members import MemberError, decode_member
-from pipeline.remote import UnsafeManifestError, check_inside, read_parquet, read_url
-from pipeline.shards import iter_samples
+from pipeline.members import decode_member
+from pipeline.remote import check_inside, read_parquet, read_url
+from pipeline.shards import DuplicateMemberError, iter_samples
+from viewbridge.errors import UserError
 
 
 @dataclass
@@ -33,35 +36,79 @@ def _fields_by_stage(manifest: dict) -> dict[str, set[str]]:
     return stages
 
 
-def check_shard(dataset: Dataset, shard: dict, decode: bool = True) -> tuple[int, str | None]:
-    """(samples found, first problem or None) for one shard; reads at most its listed bytes (+1)."""
+def check_shard(dataset: Dataset, shard: dict, decode: bool = True) -> tuple[list[str], str | None]:
+    """(keys found, in file order; first problem or None) for one shard. Reads at most its listed
+    bytes (+1); every damage (missing, not a tar, a member past the end, a duplicate member, an
+    undecodable member) is a problem naming the file, never an exception."""
     url = dataset.shard_url(shard["url"])
+    keys: list[str] = []
     try:
         check_inside(url, dataset.url)
-    except UnsafeManifestError as err:
-        return 0, str(err)
-    data = read_url(url, max_bytes=shard["bytes"])
+        data = read_url(url, max_bytes=shard["bytes"])
+    except FileNotFoundError:
+        return keys, f"{url}: missing (the manifest lists {shard['bytes']} bytes)"
+    except (UserError, OSError) as err:
+        return keys, f"{url}: could not be read ({str(err).splitlines()[0][:200]})"
     if len(data) != shard["bytes"]:
-        return 0, f"{url}: {len(data)} bytes, manifest says {shard['bytes']}"
+        return keys, f"{url}: {len(data)} bytes, manifest says {shard['bytes']}"
     digest = hashlib.sha256(data).hexdigest()
     if digest != shard["sha256"]:
-        return 0, f"{url}: sha256 {digest[:12]}... does not match the manifest's {shard['sha256'][:12]}..."
+        return keys, f"{url}: sha256 {digest[:12]}... does not match the manifest's {shard['sha256'][:12]}..."
     expected = _fields_by_stage(dataset.manifest).get(shard["stage"], set())
-    count = 0
     try:
-        for key, members in iter_samples(io.BytesIO(data)):
-            count += 1
+        for key, members in iter_samples(io.BytesIO(data), url):
+            keys.append(key)
             missing = expected - set(members)
             if missing:
-                return count, f"{url}: sample {key} lacks {', '.join(sorted(missing))}"
+                return keys, f"{url}: sample {key} lacks {', '.join(sorted(missing))}"
             if decode:
                 for ext, payload in members.items():
                     decode_member(ext, payload)
-    except (MemberError, ValueError, OSError) as err:
-        return count, f"{url}: sample {count}: {err}"
-    if count != shard["nsamples"]:
-        return count, f"{url}: {count} samples, manifest says {shard['nsamples']}"
-    return count, None
+    except DuplicateMemberError as err:
+        return keys, str(err)
+    except (UserError, tarfile.TarError, OSError, RecursionError) as err:
+        return keys, f"{url}: sample {len(keys)}: {str(err).splitlines()[0][:200]}"
+    if len(keys) != shard["nsamples"]:
+        return keys, f"{url}: {len(keys)} samples, manifest says {shard['nsamples']}"
+    return keys, None
+
+
+def _listed(problems: list[str], what: str, items: list[str], limit: int = 5) -> None:
+    """Up to ``limit`` problem lines of one kind, then one line with how many more."""
+    problems.extend(items[:limit])
+    if len(items) > limit:
+        problems.append(f"... and {len(items) - limit} more {what}")
+
+
+def check_index(index_url: str, index: dict[str, str], allowed_extra: set[str],
+                found: dict[str, dict[str, list[str]]]) -> list[str]:
+    """Every key of the index in each stage exactly once, in the shard the index names (every stage
+    names its shards alike); no sample in a shard that neither the index nor the quarantine table (a
+    sample dropped by a model stage) accounts for. ``index``, ``found``: key -> shard name(s)."""
+    problems: list[str] = []
+    for stage, where in sorted(found.items()):
+        absent = [f"{index_url}: key {k} is in no {stage} shard" for k in index if k not in where]
+        twice = [f"{index_url}: key {k} appears {len(v)} times in the {stage} shards ({', '.join(sorted(set(v)))})"
+                 for k, v in where.items() if len(v) > 1]
+        moved = [f"{index_url}: key {k} belongs to shard {index[k]}, found in {v[0]} ({stage})"
+                 for k, v in where.items() if len(v) == 1 and k in index and v[0] != index[k]]
+        unknown = [f"shard {v[0]}: sample {k} is not in {index_url}" for k, v in where.items()
+                   if k not in index and k not in allowed_extra]
+        for what, items in (("missing keys", absent), ("repeated keys", twice), ("keys in other shards", moved),
+                            ("unlisted samples", unknown)):
+            _listed(problems, what, items)
+    return problems
+
+
+def _read_table(dataset: Dataset, name: str, columns: list[str], report: VerifyReport):
+    url = dataset.table_url(name)
+    try:
+        return read_parquet(url, columns=columns)
+    except FileNotFoundError:
+        report.problems.append(f"{url}: missing")
+    except (UserError, OSError, ValueError, KeyError) as err:
+        report.problems.append(f"{url}: not a readable Parquet table ({str(err).splitlines()[0][:120]})")
+    return None
 
 
 def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -> VerifyReport:
@@ -73,29 +120,32 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
     if counts["input"] != counts["written"] + counts["quarantined"]:
         report.problems.append(f"{manifest_url}: counts do not add up: input {counts['input']} != "
                                f"written {counts['written']} + quarantined {counts['quarantined']}")
-    for name, expected in (("index", counts["written"]), ("quarantine", counts["quarantined"])):
-        url = dataset.table_url(name)
-        try:
-            rows = read_parquet(url).num_rows
-        except FileNotFoundError:
-            report.problems.append(f"{url}: missing (the manifest counts {expected} rows)")
-            continue
-        except (OSError, ValueError) as err:
-            report.problems.append(f"{url}: not a readable Parquet table ({str(err).splitlines()[0][:120]})")
-            continue
-        if rows != expected:
-            report.problems.append(f"{url}: {rows} rows, manifest counts {expected}")
+    index = _read_table(dataset, "index", ["key", "shard"], report)
+    quarantine = _read_table(dataset, "quarantine", ["key"], report)
+    for name, table, expected in (("index", index, counts["written"]), ("quarantine", quarantine,
+                                                                          counts["quarantined"])):
+        if table is not None and table.num_rows != expected:
+            report.problems.append(f"{dataset.table_url(name)}: {table.num_rows} rows, manifest counts {expected}")
     per_stage: dict[str, int] = {}
+    found: dict[str, dict[str, list[str]]] = {}
     for shard in tqdm(manifest["shards"], desc="verify", unit="shard", disable=not progress):
-        found, problem = check_shard(dataset, shard, decode)
+        keys, problem = check_shard(dataset, shard, decode)
         report.shards += 1
-        report.samples += found
+        report.samples += len(keys)
         report.bytes += shard["bytes"]
         per_stage[shard["stage"]] = per_stage.get(shard["stage"], 0) + shard["nsamples"]
+        where = found.setdefault(shard["stage"], {})
+        for key in keys:
+            where.setdefault(key, []).append(shard["name"])
         if problem:
             report.problems.append(problem)
     for stage, n in per_stage.items():
         if n != counts["written"]:
             report.problems.append(f"{manifest_url}: stage {stage} holds {n} samples, "
                                    f"{counts['written']} were written")
+    if index is not None:
+        names = (posixpath.basename(s).removesuffix(".tar") for s in index["shard"].to_pylist())
+        keys_of = dict(zip(index["key"].to_pylist(), names, strict=True))  # key -> the shard's name
+        extra = set(quarantine["key"].to_pylist()) if quarantine is not None else set()
+        report.problems.extend(check_index(dataset.table_url("index"), keys_of, extra, found))
     return report

@@ -31,7 +31,12 @@ def last_extension(ext: str) -> str:
 
 
 def decode_json(ext: str, data: bytes, rgb: bool = False) -> dict:
-    return json.loads(data)
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise MemberError(f"member .{ext} is JSON nested too deeply") from None
+    except ValueError as err:
+        raise MemberError(f"member .{ext} is not valid JSON ({str(err)[:120]})") from None
 
 
 def decode_image(ext: str, data: bytes, rgb: bool = False) -> np.ndarray:
