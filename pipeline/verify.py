@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import posixpath
 import tarfile
 from dataclasses import dataclass, field
 
@@ -82,15 +81,16 @@ def _listed(problems: list[str], what: str, items: list[str], limit: int = 5) ->
 
 def check_index(index_url: str, index: dict[str, str], allowed_extra: set[str],
                 found: dict[str, dict[str, list[str]]]) -> list[str]:
-    """Every key of the index in each stage exactly once, in the shard the index names (every stage
-    names its shards alike); no sample in a shard that neither the index nor the quarantine table (a
-    sample dropped by a model stage) accounts for. ``index``, ``found``: key -> shard name(s)."""
+    """Every key of the index in each stage exactly once, in the shard the index names; no sample in a
+    shard that neither the index nor the quarantine table (a sample dropped by a model stage) accounts
+    for. ``index``: key -> images shard URL; ``found``: stage -> key -> the images shard URL of each
+    shard holding it."""
     problems: list[str] = []
     for stage, where in sorted(found.items()):
         absent = [f"{index_url}: key {k} is in no {stage} shard" for k in index if k not in where]
         twice = [f"{index_url}: key {k} appears {len(v)} times in the {stage} shards ({', '.join(sorted(set(v)))})"
                  for k, v in where.items() if len(v) > 1]
-        moved = [f"{index_url}: key {k} belongs to shard {index[k]}, found in {v[0]} ({stage})"
+        moved = [f"{index_url}: key {k} belongs to shard {index[k]}, found in the {stage} shard of {v[0]}"
                  for k, v in where.items() if len(v) == 1 and k in index and v[0] != index[k]]
         unknown = [f"shard {v[0]}: sample {k} is not in {index_url}" for k, v in where.items()
                    if k not in index and k not in allowed_extra]
@@ -128,6 +128,7 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
             report.problems.append(f"{dataset.table_url(name)}: {table.num_rows} rows, manifest counts {expected}")
     per_stage: dict[str, int] = {}
     found: dict[str, dict[str, list[str]]] = {}
+    images_url = {s["name"]: s["url"] for s in manifest["shards"] if s["stage"] == "images"}
     for shard in tqdm(manifest["shards"], desc="verify", unit="shard", disable=not progress):
         keys, problem = check_shard(dataset, shard, decode)
         report.shards += 1
@@ -135,8 +136,8 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
         report.bytes += shard["bytes"]
         per_stage[shard["stage"]] = per_stage.get(shard["stage"], 0) + shard["nsamples"]
         where = found.setdefault(shard["stage"], {})
-        for key in keys:
-            where.setdefault(key, []).append(shard["name"])
+        for key in keys:  # every stage names its shards alike: each is compared as its images shard
+            where.setdefault(key, []).append(images_url.get(shard["name"], shard["url"]))
         if problem:
             report.problems.append(problem)
     for stage, n in per_stage.items():
@@ -144,8 +145,7 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
             report.problems.append(f"{manifest_url}: stage {stage} holds {n} samples, "
                                    f"{counts['written']} were written")
     if index is not None:
-        names = (posixpath.basename(s).removesuffix(".tar") for s in index["shard"].to_pylist())
-        keys_of = dict(zip(index["key"].to_pylist(), names, strict=True))  # key -> the shard's name
+        keys_of = dict(zip(index["key"].to_pylist(), index["shard"].to_pylist(), strict=True))
         extra = set(quarantine["key"].to_pylist()) if quarantine is not None else set()
         report.problems.extend(check_index(dataset.table_url("index"), keys_of, extra, found))
     return report

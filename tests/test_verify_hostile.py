@@ -71,7 +71,7 @@ def test_an_index_row_naming_another_shard(dataset_copy):
     pq.write_table(table, dataset_copy / "index.parquet")
     problems = _problems(dataset_copy)
     key = table["key"][0].as_py()
-    assert any(f"key {key} belongs to shard {Path(other).stem}" in p for p in problems), problems
+    assert any(f"key {key} belongs to shard {other}" in p for p in problems), problems
 
 
 def test_duplicate_members_non_tars_truncated_members_and_deep_json(dataset_copy):
