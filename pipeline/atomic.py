@@ -10,11 +10,13 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
+TEMP_TAG = "vbtmp"  # what marks a temporary file as this tool's: only such files are ever cleaned up
+
 
 def temp_name(path: Path) -> Path:
-    """A unique hidden sibling name (``.<name>.tmp-<pid>-<random><suffix>``) for writing ``path``;
+    """A unique hidden sibling name (``.<name>.vbtmp-<pid>-<random><suffix>``) for writing ``path``;
     the suffix is kept for writers that insist on one (NumPy's ``.npz``)."""
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}{path.suffix}")
+    return path.with_name(f".{path.name}.{TEMP_TAG}-{os.getpid()}-{uuid.uuid4().hex[:8]}{path.suffix}")
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], None], fsync: bool = False) -> None:
@@ -36,3 +38,20 @@ def atomic_write(path: str | Path, write: Callable[[Path], None], fsync: bool = 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
     atomic_write(path, lambda tmp: tmp.write_bytes(data))
+
+
+def write_image_atomic(path: str | Path, image, params: tuple[int, ...] = ()) -> None:
+    """Encode ``image`` (OpenCV BGR) by the file's extension and write it atomically, its folder made
+    if missing; an image that cannot be encoded raises instead of leaving nothing behind silently
+    (``cv2.imwrite`` returns False for a missing folder and writes nothing)."""
+    import cv2
+
+    from viewbridge.errors import UserError
+
+    try:
+        ok, encoded = cv2.imencode(Path(path).suffix, image, list(params))
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise UserError(f"{path}: cannot write an image with this extension (expected .png or .jpg)")
+    write_bytes_atomic(path, encoded.tobytes())

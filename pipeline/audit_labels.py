@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import write_image_atomic
+from pipeline.output_guard import claim_output
 from pipeline.sources.vigor import CITIES, LABEL_FILES, open_root, parse_label_line, read_label_file
 from viewbridge import geometry
 
@@ -118,7 +120,7 @@ def histogram_png(rows: list[dict], path: Path, title: str, width: int = 720, he
     cv2.putText(canvas, "0", (margin, height - 30), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (80, 80, 80), 1, cv2.LINE_AA)
     cv2.putText(canvas, f"{top:.1f}", (width - margin - 30, height - 30), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                 (80, 80, 80), 1, cv2.LINE_AA)
-    cv2.imwrite(str(path), canvas)
+    write_image_atomic(path, canvas)
 
 
 def write_outputs(audit: Audit, out: Path) -> list[Path]:
@@ -128,7 +130,7 @@ def write_outputs(audit: Audit, out: Path) -> list[Path]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    out.mkdir(parents=True, exist_ok=True)
+    claim_output(out, "audit-labels")
     pq.write_table(pa.Table.from_pylist(audit.rows) if audit.rows else pa.table({"key": pa.array([], pa.string())}),
                    out / "audit.parquet")
     summary = audit.summary()

@@ -9,6 +9,7 @@ import cv2
 import fsspec
 import numpy as np
 
+from pipeline.atomic import write_image_atomic
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.members import decode_member
 from pipeline.shards import iter_samples
@@ -108,7 +109,7 @@ def inspect_images(source: str | Dataset, key: str, out_png: str) -> dict:
                f"yaw={meta['yaw']:.1f} deg")
     picture = compose(draw_panorama(pano, meta["yaw"]), [draw_satellite(sat, meta)],
                       caption)
-    cv2.imwrite(out_png, picture)
+    write_image_atomic(out_png, picture)
     return meta
 
 
@@ -163,5 +164,5 @@ def inspect_cvfm(source: str | Dataset, key: str, out_png: str, matches_path: st
     picture = draw_cvfm(pano, sat, field, valid, matches)
     caption = (f"{key}  valid {meta['valid_fraction']:.1%} of depth pixels within {meta['max_distance_m']} m"
                + (f"  {len(matches[0])} matches, green = within 15 px" if matches else ""))
-    cv2.imwrite(out_png, compose(picture, [], caption))
+    write_image_atomic(out_png, compose(picture, [], caption))
     return meta

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
-import shutil
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
@@ -22,12 +21,12 @@ from tqdm import tqdm
 
 from pipeline import manifest as manifest_mod
 from pipeline import models
-from pipeline.atomic import atomic_write
+from pipeline.atomic import TEMP_TAG, atomic_write
 from pipeline.config import config_hash, stage_hash
 from pipeline.members import encode_member
 from pipeline.model_stages import STAGES, model_stage
 from pipeline.model_stages.task import build_model_shard
-from pipeline.output_guard import check_not_foreign, output_lock
+from pipeline.output_guard import check_not_foreign, claim_output, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.sample_builder import BUILDERS, quarantine_from
 from pipeline.shards import read_json_object, write_json_atomic, write_tar
@@ -189,17 +188,30 @@ def run_tasks(client, plans: list[ShardPlan], config: dict, out: Path, chash: st
 
 
 def clean_output(out: Path) -> None:
-    for name in ("shards", "_commits", "manifest.json", "index.parquet", "quarantine.parquet"):
-        p = out / name
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    """``--overwrite``: remove what jobs of ours wrote here and nothing else: each commit marker and
+    the shard it names (inside ``shards/``), the tables, the manifest; then folders left empty."""
+    shards = (out / "shards").resolve()
+    for path in sorted((out / "_commits").glob("*/*.json")):
+        marker = read_marker(path)
+        if marker is not None and isinstance(marker["shard"], str):
+            tar = (out / marker["shard"]).resolve()
+            if tar.is_relative_to(shards) and tar.suffix == ".tar":
+                tar.unlink(missing_ok=True)
+        path.unlink()
+    for name in ("manifest.json", "index.parquet", "quarantine.parquet"):
+        (out / name).unlink(missing_ok=True)
+    for folder in ("shards", "_commits"):
+        for sub in sorted((out / folder).glob("**/"), key=lambda p: len(p.parts), reverse=True):
+            with contextlib.suppress(OSError):  # not empty: it holds files of someone else's
+                sub.rmdir()
 
 
 def remove_temp_files(out: Path) -> None:
-    for p in out.rglob(".*.tmp-*"):
-        p.unlink(missing_ok=True)
+    """Temporary files of our writers (their names carry ``atomic.TEMP_TAG``) where our jobs write:
+    the folder itself, ``_commits/<stage>/`` and ``shards/<stage>/<group>/``; nothing else."""
+    for pattern in (f".*.{TEMP_TAG}-*", f"_commits/*/.*.{TEMP_TAG}-*", f"shards/*/*/.*.{TEMP_TAG}-*"):
+        for p in out.glob(pattern):
+            p.unlink(missing_ok=True)
 
 
 def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, str]:
@@ -255,6 +267,7 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
     out = Path(out)
     hashes = stage_plan(config, stages)
     chash = config_hash(config)
+    claim_output(out, "prepare")
     with output_lock(out, config["dataset"], chash):
         if overwrite:
             clean_output(out)

@@ -1,4 +1,9 @@
-"""One job per output folder, and no silent rebuild of another dataset's folder.
+"""Output folders: ours or refused, one job at a time, no silent rebuild of another dataset.
+
+Ownership (:func:`claim_output`): every folder a command creates carries ``.viewbridge-output.json``
+(which command made it, when). A new or empty folder is claimed; a non-empty folder without the
+marker belongs to someone else and is refused before anything in it is touched, by ``prepare``,
+``build-cvfm``, ``synth``, ``report`` and ``publish`` alike.
 
 Policy (docs/architecture.md): ``prepare`` holds ``<out>/.prepare.lock`` while it runs. The file
 is created exclusively (``O_CREAT | O_EXCL``) and names the holder (host, pid, start time,
@@ -18,14 +23,36 @@ import socket
 import time
 from pathlib import Path
 
-from pipeline.shards import read_json_object
+from pipeline.shards import read_json_object, write_json_atomic
 from viewbridge.errors import UserError
 
 LOCK_NAME = ".prepare.lock"
+OWNER_MARKER = ".viewbridge-output.json"
 
 
 class OutputBusyError(UserError):
     pass
+
+
+class ForeignFolderError(UserError):
+    """An output folder that this tool did not make."""
+
+
+def claim_output(out: Path, command: str) -> None:
+    """Make ``out`` ours (a new or empty folder gets the marker) or refuse it (a non-empty folder
+    without the marker, or something that is not a folder); a folder with the marker is ours."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ForeignFolderError(f"{out}: exists and is not a folder; choose a folder for --out")
+    marker = out / OWNER_MARKER
+    if marker.is_file() and not marker.is_symlink():
+        return
+    if out.is_dir() and any(out.iterdir()):
+        raise ForeignFolderError(f"{out}: a non-empty folder that pipeline did not make (it has no {OWNER_MARKER}); "
+                                 "nothing in it was changed. Choose a new or empty folder")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(marker, {"made_by": "viewbridge", "command": command,
+                               "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
 
 
 def _alive(pid: int) -> bool:

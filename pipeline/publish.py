@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import posixpath
+from pathlib import Path
 
 import fsspec
 from tqdm import tqdm
@@ -21,6 +22,7 @@ from tqdm import tqdm
 from pipeline.atomic import write_bytes_atomic
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.manifest import TABLES
+from pipeline.output_guard import OWNER_MARKER, claim_output
 from pipeline.remote import fetch_verified, is_local, local_path, read_url, with_retries
 from viewbridge.errors import UserError
 
@@ -43,6 +45,22 @@ def _write_last(url: str, data: bytes) -> None:
         write_bytes_atomic(local_path(url), data)
     else:
         _write(url, data)
+
+
+def claim_destination(dest: str) -> None:
+    """A local folder is claimed like every output folder (pipeline.output_guard); elsewhere the same
+    rule through fsspec: a destination that holds files but not our marker is refused."""
+    if is_local(dest):
+        claim_output(Path(local_path(dest)), "publish")
+        return
+    fs, root = fsspec.core.url_to_fs(dest)
+    marker = f"{root}/{OWNER_MARKER}"
+    if fs.exists(marker):
+        return
+    if fs.exists(root) and fs.ls(root, detail=False):
+        raise PublishError(f"{dest}: holds files that pipeline did not publish (no {OWNER_MARKER}); nothing there "
+                           "was changed. Publish to a new or empty folder")
+    _write(f"{dest}/{OWNER_MARKER}", json.dumps({"made_by": "viewbridge", "command": "publish"}).encode())
 
 
 def content_path(relative: str, sha256: str) -> str:
@@ -84,6 +102,7 @@ def publish(source: str | Dataset, dest: str, progress: bool = True) -> dict:
     dest = dest.rstrip("/")
     if _same_folder(manifest_url, dest):
         raise PublishError(f"{dest}: is the folder of {manifest_url} itself; publish to another folder")
+    claim_destination(dest)
     uploaded, reused = 0, 0
     published = json.loads(json.dumps(manifest))
     for shard in tqdm(published["shards"], desc="publish", unit="shard", disable=not progress):

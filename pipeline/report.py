@@ -15,8 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.atomic import write_image_atomic
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.inspect_sample import draw_cvfm, draw_panorama, draw_satellite, read_sample, stored_images
+from pipeline.output_guard import claim_output
 from pipeline.stages.cvfm import decode_field
 
 FULL_SIZE = {"vigor": (105214, "VIGOR's 105,214 panoramas"), "cvfm": (32509, "the paper's 32,509 CVFM pairs")}
@@ -40,7 +42,7 @@ def _table(header: list[str], rows: list[list], left: int = 1, check: str | None
 
 
 def _png(path: Path, image: np.ndarray) -> str:
-    cv2.imwrite(str(path), image)
+    write_image_atomic(path, image)
     return path.name
 
 
@@ -89,8 +91,8 @@ def _thumbnail(dataset: Dataset, row: dict) -> np.ndarray:
 def build_report(source: str | Dataset, out: str | Path, audit_dir: str | None = None, thumbnails: int = 8) -> Path:
     """Write ``out/report.html`` (and its pictures); returns the page's path."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     dataset = open_dataset(source)
+    claim_output(out, "report")
     manifest, manifest_url = dataset.manifest, dataset.url
     index = dataset.table("index").to_pylist()
     quarantine = dataset.table("quarantine").to_pylist()

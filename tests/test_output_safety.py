@@ -9,9 +9,10 @@ import sys
 import time
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 
-from pipeline.output_guard import LOCK_NAME, OutputBusyError
+from pipeline.output_guard import LOCK_NAME, OWNER_MARKER, ForeignFolderError, OutputBusyError, claim_output
 from pipeline.verify import verify
 from tests.conftest import run_prepare, shard_bytes, small_config
 
@@ -47,7 +48,7 @@ def test_second_job_on_one_folder_is_refused_while_the_first_completes(vigor_wor
 
 def test_stale_or_garbage_locks_are_taken_over(vigor_world, tmp_path):
     out = tmp_path / "out"
-    out.mkdir()
+    claim_output(out, "prepare")  # a folder of ours whose job died
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     (out / LOCK_NAME).write_text(json.dumps({"host": os.uname().nodename, "pid": int(dead.stdout), "started": "x"}))
     assert run_prepare(vigor_world, out).counts["written"] == 32
@@ -100,3 +101,84 @@ def test_resume_or_new_stage_with_other_labels_is_refused(world_copy, small_data
     with pytest.raises(OutputBusyError, match=r"built from the labels in .*splits__corrected .*this run reads"):
         run_prepare(world_copy, out)
     assert run_prepare(world_copy, out, overwrite=True).counts["written"] == 32
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _foreign_folder(path: Path) -> dict[str, bytes]:
+    """Someone else's folder with files that have our names and temporary-looking names."""
+    for name, data in {"manifest.json": b'{"theirs": 1}', "index.parquet": b"their table",
+                       "shards/images/g/x.tar": b"their tar", ".notes.tmp-123": b"their draft",
+                       "deep/er/.paper.tex.tmp-9-ab": b"their paper", "splits__corrected/NewYork/a.txt": b"labels"
+                       }.items():
+        (path / name).parent.mkdir(parents=True, exist_ok=True)
+        (path / name).write_bytes(data)
+    return _snapshot(path)
+
+
+def test_commands_refuse_a_folder_that_is_not_ours_and_touch_nothing(vigor_world, dressd_world, small_dataset,
+                                                                      tmp_path):
+    theirs = tmp_path / "theirs"
+    before = _foreign_folder(theirs)
+    manifest = str(small_dataset / "manifest.json")
+    for cmd in (_cmd(vigor_world, theirs), _cmd(vigor_world, theirs) + ["--overwrite"],
+                [PIPELINE, "synth", "--layout", "vigor", "--out", str(theirs), "--panoramas", "4"],
+                [PIPELINE, "report", manifest, "--out", str(theirs)],
+                [PIPELINE, "publish", manifest, "--to", str(theirs)],
+                [PIPELINE, "build-cvfm", "--root", str(dressd_world), "--out", str(theirs)]):
+        run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        lines = run.stderr.strip().splitlines()
+        assert run.returncode == 1 and len(lines) == 1 and "Traceback" not in run.stderr, (cmd, run.stderr)
+        assert str(theirs) in lines[0] and "did not" in lines[0], (cmd, lines)
+        assert _snapshot(theirs) == before, cmd
+
+
+def test_overwrite_removes_only_what_our_jobs_wrote(vigor_world, small_dataset, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(small_dataset, out)
+    group = sorted((out / "shards" / "images").iterdir())[0]
+    theirs = {group / "README.txt": b"a note someone left", out / "shards" / "images" / ".keep.tmp-1": b"x",
+              out / "notes" / ".draft.tmp-77": b"their draft"}
+    for path, data in theirs.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    ours = group / f".{sorted(group.glob('*.tar'))[0].name}.vbtmp-999999-deadbeef"
+    ours.write_bytes(b"a temporary file a killed job of ours left")
+    result = run_prepare(vigor_world, out, small_config("shard_size=5"), overwrite=True)
+    assert result.counts["written"] == 32 and verify(str(out / "manifest.json")).ok
+    assert all(path.read_bytes() == data for path, data in theirs.items()) and not ours.exists()
+
+
+def test_synth_claims_its_root_and_inspect_writes_what_it_says(small_dataset, tmp_path):
+    root = tmp_path / "w"
+    run = subprocess.run([PIPELINE, "synth", "--layout", "vigor", "--out", str(root), "--panoramas", "4"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and (root / OWNER_MARKER).is_file(), run.stderr
+    run = subprocess.run([PIPELINE, "synth", "--layout", "vigor", "--out", str(root), "--panoramas", "4"],
+                         capture_output=True, text=True, timeout=300)  # ours: rendered again
+    assert run.returncode == 0, run.stderr
+    with pytest.raises(ForeignFolderError, match="not a folder"):
+        claim_output(root / "_synth" / "truth.json", "report")
+    key = pq.read_table(small_dataset / "index.parquet", columns=["key"])["key"][0].as_py()
+    png = tmp_path / "missing" / "folder" / "k.png"
+    run = subprocess.run([PIPELINE, "inspect", str(small_dataset / "manifest.json"), "--key", key, "--out", str(png)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and png.stat().st_size > 0, run.stderr
+    run = subprocess.run([PIPELINE, "inspect", str(small_dataset / "manifest.json"), "--key", key, "--out",
+                          str(tmp_path / "k.nope")], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1 and "k.nope" in run.stderr and not (tmp_path / "k.nope").exists(), run.stderr
+
+
+def test_the_local_cluster_listens_on_loopback_only(vigor_world, tmp_path):
+    seen = {}
+
+    def look(client):
+        info = client.scheduler_info()
+        seen["scheduler"] = info["address"]
+        seen["workers"] = list(info["workers"])
+
+    run_prepare(vigor_world, tmp_path / "out", on_client=look)
+    assert seen["scheduler"].startswith("tcp://127.0.0.1:")
+    assert seen["workers"] and all(w.startswith("tcp://127.0.0.1:") for w in seen["workers"]), seen

@@ -73,4 +73,4 @@ def test_interrupted_job_resumes_without_rewriting_committed_shards(vigor_world,
     reference = tmp_path / "reference"
     subprocess.run([*cmd[:7], str(reference), *cmd[8:]], check=True, capture_output=True)
     assert shard_bytes(out) == shard_bytes(reference)
-    assert not list(out.rglob(".*.tmp-*"))
+    assert not list(out.rglob(".*.vbtmp-*"))

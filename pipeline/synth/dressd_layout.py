@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from pipeline.depth import encode_dressd
+from pipeline.output_guard import claim_output
 from pipeline.synth.city import build_city, street_positions
 from pipeline.synth.common import SCENES, panoid, run_pool, save_scene, write_lines
 from pipeline.synth.render import render_ortho, render_panorama
@@ -49,6 +50,7 @@ def write_dressd_world(out: str | Path, panoramas: int = 100, seed: int = 0, wor
                        cities: tuple[str, ...] = tuple(CITY_ORIGINS)) -> dict:
     """Render a DReSS-D-layout world with ``panoramas`` cameras spread over ``cities``."""
     out = Path(out)
+    claim_output(out, "synth")  # never over someone else's root (a real download's label files)
     truth = {"layout": "dressd", "seed": seed, "cities": {}, "panoramas": []}
     jobs = []
     per_city = np.array_split(np.arange(panoramas), len(cities))

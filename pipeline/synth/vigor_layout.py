@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.output_guard import claim_output
 from pipeline.synth.city import build_city, street_positions
 from pipeline.synth.common import SCENES, panoid, run_pool, save_scene, write_lines
 from pipeline.synth.render import render_ortho, render_panorama
@@ -80,6 +81,7 @@ def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, work
     prepare such a world with ``source_sizes.pano`` set to the same size.
     """
     out = Path(out)
+    claim_output(out, "synth")  # never over someone else's root (a real download's label files)
     truth = {"layout": "vigor", "seed": seed, "cities": {}, "panoramas": []}
     pano_jobs, tile_jobs = [], []
     per_city = np.array_split(np.arange(panoramas), len(cities))
