@@ -9,24 +9,28 @@ from pathlib import Path
 
 import yaml
 
-from viewbridge.errors import UserError
+from pipeline.config_schema import ConfigError, check_config, check_value
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 
-class ConfigError(UserError):
-    pass
-
-
 def load_config(dataset: str, path: str | None = None, overrides: tuple[str, ...] = ()) -> dict:
-    """The dataset's default config (or ``path``) with ``key.sub=value`` overrides applied."""
-    source = Path(path) if path else CONFIG_DIR / f"{dataset}.yaml"
-    config = _read(source)
+    """The dataset's default config (or ``path``) with ``key.sub=value`` overrides applied.
+
+    A config file and every override are checked against the dataset's built-in defaults (the
+    schema: pipeline.config_schema): unknown keys, wrong types and values out of range are refused
+    with the file or the ``--set`` at fault named."""
+    default = _read(CONFIG_DIR / f"{dataset}.yaml")
+    config = _read(Path(path)) if path else copy.deepcopy(default)
+    if path:
+        check_config(config, default, str(path))
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected key=value (e.g. pano.height=256)")
         key, value = item.split("=", 1)
-        set_key(config, key, parse_value(value))
+        value = parse_value(value)
+        check_value(key, value, default, f"--set {item}")
+        set_key(config, key, value)
     return config
 
 
@@ -58,14 +62,11 @@ def _merge(base: dict, over: dict) -> dict:
 
 
 def set_key(config: dict, dotted: str, value) -> None:
+    """Set ``a.b.c`` (a key the schema knows: :func:`check_value` first)."""
     node = config
     *parents, last = dotted.split(".")
     for part in parents:
-        if not isinstance(node.get(part), dict):
-            raise ConfigError(f"--set {dotted}: {part!r} is not a section of the config")
-        node = node[part]
-    if last not in node:
-        raise ConfigError(f"--set {dotted}: unknown key {last!r} (known: {', '.join(node)})")
+        node = node.setdefault(part, {})
     node[last] = value
 
 
