@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from pipeline import source_images
 from pipeline.depth import PRESETS, decode_depth
 from pipeline.members import encode_member
@@ -109,9 +111,26 @@ def read_corner_box(path: str) -> tuple[float, float, float, float]:
 
 
 def satellite_geometry(sample: Sample, tile_hw: tuple[int, int]) -> tuple[tuple[float, float], float]:
-    """Camera pixel and GSD of the source satellite image: from the labels, or a corner box."""
+    """Camera pixel and GSD of the source satellite image: from the labels, or a corner box. A
+    camera that does not fall inside its tile is BadInput (``camera_outside_tile``): the label or
+    the name lies, and the crop would show another place."""
     if "tl_pos" not in sample.extra:
-        return (sample.cam_x_src, sample.cam_y_src), sample.src_gsd
+        cam, gsd = (sample.cam_x_src, sample.cam_y_src), sample.src_gsd
+        where = sample.source
+    else:
+        cam, gsd = _box_geometry(sample, tile_hw)
+        where = sample.pano_path
+    h, w = tile_hw
+    if not (0 <= cam[0] < w and 0 <= cam[1] < h):  # False for NaN too
+        metres = math.hypot(cam[0] - w / 2, cam[1] - h / 2) * gsd
+        raise BadInput("camera_outside_tile", f"{where}: the camera is at pixel ({cam[0]:.1f}, {cam[1]:.1f}) of "
+                                              f"{sample.sat_path}, outside its {w} x {h} pixels ({metres:.0f} m from "
+                                              "its centre)")
+    return cam, gsd
+
+
+def _box_geometry(sample: Sample, tile_hw: tuple[int, int]) -> tuple[tuple[float, float], float]:
+    """DReSS-D: the camera pixel from the name's coordinates in the tile's corner box, and its GSD."""
     box = read_corner_box(sample.extra["tl_pos"])
     gx, gy = geometry.box_gsd(*box, tile_hw[1], tile_hw[0])
     if abs(gx - gy) > 0.02 * gx:

@@ -206,3 +206,64 @@ def test_label_files_with_a_bom_and_crlf_lose_nothing(vigor_world, world_copy):
     dirty = read_vigor(str(world_copy), "auto")
     assert not dirty.quarantine and len(dirty.samples) == len(clean.samples) == 32
     assert [(s.key, s.roles) for s in dirty.samples] == [(s.key, s.roles) for s in clean.samples]
+
+
+def _quarantined(out: Path) -> dict[str, list[dict]]:
+    by_reason: dict[str, list[dict]] = {}
+    for row in pq.read_table(out / "quarantine.parquet").to_pylist():
+        by_reason.setdefault(row["reason"], []).append(row)
+    return by_reason
+
+
+def test_label_values_that_no_camera_can_have_are_quarantined(world_copy, tmp_path):
+    """NaN and infinite deltas, a NaN latitude, and a delta that puts the camera 5000 px outside its
+    640 px tile parse as numbers: each gets its own reason, and nothing else is lost."""
+    label = world_copy / "splits__corrected" / "Chicago" / "same_area_balanced_train__corrected.txt"
+    lines = label.read_text().splitlines()
+    fields = [line.split() for line in lines[:4]]
+    fields[0][2] = "nan"
+    fields[1][3] = "-inf"
+    fields[2][2] = "5000.0"
+    name = fields[3][0].split(",")
+    fields[3][0] = ",".join([name[0], "nan", *name[2:]])
+    label.write_text("\n".join([" ".join(f) for f in fields] + lines[4:]))
+    out = tmp_path / "out"
+    result = run_prepare(world_copy, out, small_config("max_error_rate=0.5"))
+    reasons = _quarantined(out)
+    assert sorted((r, len(v)) for r, v in reasons.items()) == [("bad_label_value", 3), ("camera_outside_tile", 1)]
+    assert all(f"{label}:{i}" in row["detail"] for i, row in zip((1, 2, 4), reasons["bad_label_value"], strict=True))
+    assert "outside its 640 x 640 pixels" in reasons["camera_outside_tile"][0]["detail"]
+    c = result.counts
+    # the three refused lines are inputs of their own; their panoramas still come in through the
+    # cross-area list, which names them with sound values; the camera outside its tile does not
+    assert (c["input"], c["written"], c["quarantined"]) == (35, 31, 4)
+    assert verify(str(out / "manifest.json")).ok
+
+
+def test_dressd_split_values_and_a_panorama_named_far_from_its_tile(dressd_world, tmp_path):
+    from tests.conftest import run_source
+
+    root = tmp_path / "dressd"
+    shutil.copytree(dressd_world, root)
+    split = root / "split_slice_loc" / "Chicago" / "same_area_balanced_train.txt"
+    name, *rands = split.read_text().split()
+    split.write_text(" ".join([name, "nan", rands[1], rands[2]]))
+    city = root / "split_slice_loc" / "Tokyo"
+    far = next(iter(sorted((root / "Tokyo" / "panorama").iterdir())))
+    parts = far.name.split(",")
+    moved = ",".join([parts[0], parts[1], f"{float(parts[2]) + 1.0:.6f}", *parts[3:]])  # 111 km north
+    far.rename(far.with_name(moved))
+    depth = root / "Tokyo" / "depth" / "North" / far.name.replace(".jpg", ".depthmap.jpg")
+    depth.rename(depth.with_name(moved.replace(".jpg", ".depthmap.jpg")))
+    for f in city.iterdir():
+        f.write_text(f.read_text().replace(far.name, moved))
+    out = tmp_path / "out"
+    result = run_source("dressd", root, out, "max_error_rate=0.5", "pano.height=128", "pano.width=256",
+                        "sat.size=128", "sat.gsd=0.6")
+    reasons = _quarantined(out)
+    assert sorted(reasons) == ["bad_label_value", "camera_outside_tile"], reasons
+    assert str(split) in reasons["bad_label_value"][0]["detail"]
+    outside = reasons["camera_outside_tile"][0]["detail"]
+    assert moved in outside and "km" not in outside and int(outside.rsplit("(", 1)[1].split(" m")[0]) > 100_000
+    c = result.counts
+    assert c["input"] == c["written"] + c["quarantined"] and verify(str(out / "manifest.json")).ok

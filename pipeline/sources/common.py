@@ -4,6 +4,7 @@ the seeded validation fold, label-file reading and key safety."""
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -69,6 +70,30 @@ class LabelScan:
                 "missing_cities": self.missing,
                 "missing_splits": missing_protocol_splits(self.present, self.cross_train, self.cross_test),
                 "split_fingerprint": self._fingerprint.hexdigest(), "label_files": self.label_files}
+
+
+class LabelValueError(ValueError):
+    """A label line that parses but holds a value no camera can have (NaN, infinity, a latitude
+    beyond the poles, a split shift outside [-1, 1]): quarantined as ``bad_label_value``."""
+
+
+def finite_values(texts, what: str, bound: float = math.inf) -> list[float]:
+    """``texts`` as floats (ValueError if one is not a number), each finite with ``|v| <= bound``
+    (LabelValueError otherwise)."""
+    try:
+        values = [float(t) for t in texts]
+    except ValueError:
+        raise ValueError(f"non-numeric {what} among {list(texts)}") from None
+    bad = [t for t, v in zip(texts, values, strict=True) if not (math.isfinite(v) and abs(v) <= bound)]
+    if bad:
+        limit = "finite" if bound == math.inf else f"finite and within +-{bound:g}"
+        raise LabelValueError(f"{what} {', '.join(map(repr, bad))}: expected {limit} numbers")
+    return values
+
+
+def check_lat_lon(lat: str, lon: str) -> None:
+    finite_values([lat], "latitude", 90.0)
+    finite_values([lon], "longitude", 180.0)
 
 
 def join(base: str, *parts: str) -> str:
@@ -168,8 +193,8 @@ def collect_entries(city: str, label_lines, parse, quarantine: list, accept: set
                 pano, panoid, payload = parse(line)
             except ValueError as err:
                 inputs += 1
-                quarantine.append(QuarantineRow(f"{city}:{line.split()[0]}", where, "bad_label_line",
-                                                f"{where}: {err}"))
+                reason = "bad_label_value" if isinstance(err, LabelValueError) else "bad_label_line"
+                quarantine.append(QuarantineRow(f"{city}:{line.split()[0]}", where, reason, f"{where}: {err}"))
                 continue
             key = f"{city}_{panoid}"
             if (counted := refuse_unsafe_key(key, where, refused, quarantine)) is not None:

@@ -35,14 +35,12 @@ def _parse(line: str, city: str):
     fields = line.split()
     if len(fields) != 4:
         raise ValueError(f"expected 4 whitespace-separated fields, found {len(fields)}")
-    try:
-        rands = [float(v) for v in fields[1:]]
-    except ValueError:
-        raise ValueError(f"non-numeric value among {fields[1:]}") from None
+    rands = common.finite_values(fields[1:], "split value (o_rand x_rand y_rand)", 1.0)
     parts = fields[0][: -len(".jpg")].split(",") if fields[0].endswith(".jpg") else []
     if len(parts) != 6 or parts[0] != city:
         raise ValueError(f"panorama name {fields[0]!r} is not '{city},<panoid>,<lat>,<lon>,<hei>,<year>.jpg'")
-    float(parts[2]), float(parts[3])
+    common.check_lat_lon(parts[2], parts[3])
+    common.finite_values([parts[4]], "camera height")
     return fields[0], parts, rands
 
 

@@ -14,8 +14,10 @@ from pipeline.sources.common import (
     LayoutError,
     Source,
     SourceIndex,
+    check_lat_lon,
     collect_entries,
     file_names,
+    finite_values,
     join,
     missing_file,
     protocol_roles,
@@ -76,15 +78,12 @@ def parse_label_line(line: str):
     sats = []
     for k in range(4):
         name, d_row, d_col = fields[1 + 3 * k: 4 + 3 * k]
-        try:
-            sats.append((name, float(d_row), float(d_col)))
-        except ValueError:
-            raise ValueError(f"non-numeric delta in {d_row!r} {d_col!r}") from None
+        sats.append((name, *finite_values([d_row, d_col], "delta")))
     pano = fields[0]
     parts = pano.split(",")
     if len(parts) != 4 or not pano.endswith(",.jpg"):
         raise ValueError(f"panorama name {pano!r} is not '<panoid>,<lat>,<lon>,.jpg'")
-    float(parts[1]), float(parts[2])
+    check_lat_lon(parts[1], parts[2])
     return pano, sats
 
 
