@@ -22,6 +22,10 @@ from pipeline.output_guard import claim_output
 from pipeline.stages.cvfm import decode_field
 
 FULL_SIZE = {"vigor": (105214, "VIGOR's 105,214 panoramas"), "cvfm": (32509, "the paper's 32,509 CVFM pairs")}
+# Every string from a dataset is escaped; the policy forbids scripts, frames, forms and anything
+# fetched from elsewhere, in case a string ever slips through: the page shows its own pictures only.
+CSP = ('<meta http-equiv="Content-Security-Policy" content="default-src \'none\'; img-src \'self\' file:; '
+       'style-src \'unsafe-inline\'; base-uri \'none\'; form-action \'none\'">')
 STYLE = """body{font-family:sans-serif;margin:24px;color:#222;max-width:1400px}
 table{border-collapse:collapse;margin:8px 0 18px}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#f0f0f0}td.l,th.l{text-align:left}.ok{color:#070}.bad{color:#b00}
@@ -145,7 +149,8 @@ def build_report(source: str | Dataset, out: str | Path, audit_dir: str | None =
                  "tile's valid box (white), height map when present</p>"
                  f'<div class="grid">{"".join(figures)}</div>')
     page = out / "report.html"
-    page.write_text(f"<!doctype html><html><head><meta charset=\"utf-8\"><title>{html.escape(manifest['dataset'])} "
+    title = html.escape(manifest["dataset"])
+    page.write_text(f"<!doctype html><html><head><meta charset=\"utf-8\">{CSP}<title>{title} "
                     f"report</title><style>{STYLE}</style></head><body>{''.join(parts)}</body></html>")
     return page
 
@@ -189,5 +194,5 @@ def _stages(manifest: dict) -> str:
     full = FULL_SIZE.get(manifest["dataset"])
     estimate = (f"<p>about {total / 1e3:.0f} kB per sample: {total * full[0] / 1e9:.1f} GB for {full[1]}</p>"
                 if full and total else "")
-    return "<h2>Stages</h2><p>" + ", ".join(manifest["stages"]) + "</p>" + _table(
+    return "<h2>Stages</h2><p>" + html.escape(", ".join(manifest["stages"])) + "</p>" + _table(
         ["member", "stage", "model", "weights sha256", "cosine to fp32", "kB / sample"], rows, left=4) + estimate

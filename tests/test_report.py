@@ -121,3 +121,33 @@ def test_report_and_audit_over_http(featured_dataset, vigor_world, tmp_path):
     finally:
         for server in servers:
             server.shutdown()
+
+
+def test_strings_from_a_dataset_never_become_markup(dataset_copy, tmp_path):
+    """A stage name with HTML is refused by the manifest schema; HTML in a quarantine row's text (it
+    quotes the label line) is escaped; the page forbids scripts whatever slips through."""
+    import pyarrow as pa
+
+    from pipeline.manifest import ManifestError, load_manifest
+    from pipeline.report import build_report
+
+    manifest_path = dataset_copy / "manifest.json"
+    original = manifest_path.read_text()
+    hostile = json.loads(original)
+    hostile["stages"] = ["images", "<img src=x onerror=alert(1)>"]
+    manifest_path.write_text(json.dumps(hostile))
+    with pytest.raises(ManifestError, match="schema violation at stages/1"):
+        load_manifest(str(manifest_path))
+    hostile = json.loads(original)
+    hostile["shards"][0]["group"] = "g<script>"
+    manifest_path.write_text(json.dumps(hostile))
+    with pytest.raises(ManifestError, match="schema violation at shards/0/group"):
+        load_manifest(str(manifest_path))
+    manifest_path.write_text(original)
+    row = {"key": "Chicago:<b>x</b>", "source": "labels.txt:1", "reason": "bad_label_line",
+           "detail": "labels.txt:1: panorama name '<script>alert(1)</script>' is not '<panoid>,<lat>,<lon>,.jpg'",
+           "stage": "source"}
+    pq.write_table(pa.Table.from_pylist([row]), dataset_copy / "quarantine.parquet")
+    page = build_report(str(manifest_path), tmp_path / "report", thumbnails=1).read_text()
+    assert "<script" not in page and "&lt;script&gt;alert(1)&lt;/script&gt;" in page
+    assert "Content-Security-Policy" in page and "default-src 'none'" in page
