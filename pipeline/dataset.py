@@ -10,7 +10,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.manifest import read_manifest, shard_url, table_url
-from pipeline.remote import read_parquet
+from pipeline.remote import check_inside, fetch_verified, read_parquet
+
+MAX_TABLE_BYTES = 4 << 30  # the index of all of VIGOR with its semi-positives is about 80 MB
 
 
 @dataclass(frozen=True)
@@ -43,8 +45,18 @@ class Dataset:
         return table_url(self.url, self.manifest, name)
 
     def table(self, name: str, columns: list[str] | None = None):
-        """The ``index`` or ``quarantine`` table (pyarrow)."""
-        return read_parquet(self.table_url(name), columns=columns)
+        """The ``index`` or ``quarantine`` table (pyarrow): inside the dataset, at most
+        ``MAX_TABLE_BYTES`` read."""
+        url = self.table_url(name)
+        check_inside(url, self.url)
+        return read_parquet(url, columns=columns, max_bytes=MAX_TABLE_BYTES)
+
+    def read_shard(self, entry: dict) -> bytes:
+        """The bytes of a shard the manifest lists (``entry``), inside the dataset, checked against its
+        size and sha256 before anyone reads a member (:class:`pipeline.remote.ShardChecksumError`)."""
+        url = self.shard_url(entry["url"])
+        check_inside(url, self.url)
+        return fetch_verified(url, entry["sha256"], entry["bytes"])
 
     def shards_of(self, keys: list[str]) -> dict[str, str]:
         """key -> its images-stage shard (index.parquet's ``shard``), from one read of the index;

@@ -38,11 +38,11 @@ def decode_depth(data: bytes, name: str, spec: DepthSpec, expected_hw: tuple[int
     from pipeline.source_images import decode
 
     if spec.name == "npy_m":
-        import io
+        from pipeline.members import MemberError, decode_npy
 
-        try:
-            raw = np.load(io.BytesIO(data), allow_pickle=False).astype(np.float32)
-        except ValueError as err:
+        try:  # the header read first: a file that declares more than it holds is refused unallocated
+            raw = decode_npy("npy", data).astype(np.float32)
+        except (MemberError, ValueError) as err:
             raise BadInput("decode_error", f"{name}: not a .npy depth map ({err})") from None
     else:
         raw = decode(data, name, tuple(expected_hw), flags=cv2.IMREAD_UNCHANGED)

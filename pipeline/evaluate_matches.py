@@ -6,12 +6,11 @@ import csv
 import io
 from dataclasses import replace
 
-import fsspec
 import numpy as np
 
 from pipeline.dataset import Dataset, open_dataset
-from pipeline.members import decode_member
-from pipeline.remote import fetch_verified, read_parquet
+from pipeline.members import decode_member, read_npz
+from pipeline.remote import read_parquet, read_url
 from pipeline.shards import iter_samples
 from pipeline.stages.cvfm import decode_field
 from viewbridge.errors import UserError
@@ -33,7 +32,7 @@ def load_fields(source: str | Dataset) -> tuple[dict, Dataset]:
                               "(build one with `pipeline build-cvfm`)")
     pairs = {}
     for shard in dataset.manifest["shards"]:
-        data = fetch_verified(dataset.shard_url(shard["url"]), shard["sha256"], shard["bytes"])
+        data = dataset.read_shard(shard)
         for key, members in iter_samples(io.BytesIO(data), select={"json", "cvfm.npz"}.__contains__):
             meta = decode_member("json", members["json"])
             field, valid = decode_field(decode_member("cvfm.npz", members["cvfm.npz"]))
@@ -63,8 +62,7 @@ def load_predictions(path: str) -> dict:
 
 def load_dense(path: str, dtype=np.float64) -> dict:
     """key -> array from an .npz with one array per key (predicted fields, depth-model outputs)."""
-    with fsspec.open(path, "rb") as f, np.load(io.BytesIO(f.read()), allow_pickle=False) as z:
-        return {k: z[k].astype(dtype) for k in z.files}
+    return {k: v.astype(dtype) for k, v in read_npz(read_url(path), path).items()}
 
 
 def labelled(spec: str) -> tuple[str, str]:

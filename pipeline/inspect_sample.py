@@ -6,7 +6,6 @@ import io
 import math
 
 import cv2
-import fsspec
 import numpy as np
 
 from pipeline.atomic import write_image_atomic
@@ -46,10 +45,9 @@ def read_sample(dataset: Dataset, key: str, shard: str | None = None) -> dict:
     for entry in dataset.manifest["shards"]:
         if entry["url"].rsplit("/", 1)[-1] != name:
             continue
-        with fsspec.open(dataset.shard_url(entry["url"]), "rb") as f:
-            for k, members in iter_samples(io.BytesIO(f.read())):
-                if k == key:
-                    sample.update({ext: decode_member(ext, d) for ext, d in members.items()})
+        for k, members in iter_samples(io.BytesIO(dataset.read_shard(entry)), entry["url"]):
+            if k == key:
+                sample.update({ext: decode_member(ext, d) for ext, d in members.items()})
     return sample
 
 

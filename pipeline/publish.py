@@ -23,7 +23,7 @@ from pipeline.atomic import write_bytes_atomic
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.manifest import TABLES
 from pipeline.output_guard import OWNER_MARKER, claim_output
-from pipeline.remote import fetch_verified, is_local, local_path, read_url, with_retries
+from pipeline.remote import is_local, local_path, read_url, with_retries
 from viewbridge.errors import UserError
 
 
@@ -106,7 +106,7 @@ def publish(source: str | Dataset, dest: str, progress: bool = True) -> dict:
     uploaded, reused = 0, 0
     published = json.loads(json.dumps(manifest))
     for shard in tqdm(published["shards"], desc="publish", unit="shard", disable=not progress):
-        data = fetch_verified(dataset.shard_url(shard["url"]), shard["sha256"], shard["bytes"])
+        data = dataset.read_shard(shard)
         shard["url"] = content_path(shard["url"], shard["sha256"])
         if _put(f"{dest}/{shard['url']}", data, shard["sha256"]):
             uploaded += len(data)

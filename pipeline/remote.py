@@ -359,7 +359,7 @@ class LocalVerifier:
         return io.BytesIO(data)
 
 
-def read_parquet(url: str, columns: list[str] | None = None):
+def read_parquet(url: str, columns: list[str] | None = None, max_bytes: int | None = None):
     """A Parquet table from any fsspec URL, read from memory.
 
     pyarrow reading through a Python file object can race its I/O threads at interpreter exit
@@ -368,4 +368,7 @@ def read_parquet(url: str, columns: list[str] | None = None):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    return pq.read_table(pa.BufferReader(read_url(url)), columns=columns)
+    data = read_url(url, max_bytes=max_bytes)
+    if max_bytes is not None and len(data) > max_bytes:
+        raise RemoteReadError(f"{url}: larger than the {max_bytes} bytes a table may have; refused")
+    return pq.read_table(pa.BufferReader(data), columns=columns)

@@ -111,3 +111,53 @@ def test_npy_headers_parsed_once_per_field_still_refuse_and_read_every_version()
         assert np.array_equal(out, array) and not out.flags.writeable
     with pytest.raises(ValueError):
         decode_member("a.npy", encode_member("npy", array)[:20])
+
+
+def _npy_header(shape, dtype="<f8") -> bytes:
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+def test_an_npz_that_declares_more_than_it_holds_is_refused_unallocated():
+    """A 100 kB .npz whose array header declares 20 GB: refused from the header, in bounded memory;
+    an honest but oversized array is refused by the bound, a right-sized one decodes."""
+    import tracemalloc
+    import zipfile
+
+    from pipeline.members import MemberError, read_npz
+
+    lying = io.BytesIO()
+    with zipfile.ZipFile(lying, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("field.npy", _npy_header((50_000, 50_000)) + bytes(100_000))
+    tracemalloc.start()
+    with pytest.raises(MemberError, match=r"declares \(50000, 50000\) float64 \(20000000000 bytes\)"):
+        read_npz(lying.getvalue(), "member .cvfm.npz")
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 5 << 20, peak
+    honest = io.BytesIO()
+    np.savez_compressed(honest, field=np.zeros((1024, 1024)), small=np.arange(3))
+    with pytest.raises(MemberError, match="more than the 1048576 bytes"):
+        read_npz(honest.getvalue(), "x.npz", max_array_bytes=1 << 20)
+    arrays = read_npz(honest.getvalue(), "x.npz")
+    assert arrays["field"].shape == (1024, 1024) and list(arrays["small"]) == [0, 1, 2]
+    objects = io.BytesIO()
+    with zipfile.ZipFile(objects, "w") as z:
+        z.writestr("o.npy", _npy_header((1,), "|O") + b"x" * 8)
+    with pytest.raises(MemberError, match="Python objects"):
+        read_npz(objects.getvalue(), "o.npz")
+
+
+def test_a_lying_prediction_file_is_refused_by_the_dense_loader(tmp_path):
+    """--dense and --ground-depth files (pipeline.evaluate_matches.load_dense) are read the same way."""
+    import zipfile
+
+    from pipeline.evaluate_matches import load_dense
+    from pipeline.members import MemberError
+
+    bomb = tmp_path / "dense.npz"
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("Chicago_x.npy", _npy_header((100_000, 100_000, 2), "<f4") + bytes(64))
+    with pytest.raises(MemberError, match=f"{bomb}: Chicago_x.npy declares"):
+        load_dense(str(bomb))

@@ -267,3 +267,12 @@ def test_dressd_split_values_and_a_panorama_named_far_from_its_tile(dressd_world
     assert moved in outside and "km" not in outside and int(outside.rsplit("(", 1)[1].split(" m")[0]) > 100_000
     c = result.counts
     assert c["input"] == c["written"] + c["quarantined"] and verify(str(out / "manifest.json")).ok
+
+
+def test_an_overlong_label_line_is_one_quarantine_row(world_copy, tmp_path):
+    label = world_copy / "splits__corrected" / "Seattle" / "same_area_balanced_test__corrected.txt"
+    label.write_text(label.read_text() + "\n" + "x" * 100_000 + " 1 2")
+    result = run_prepare(world_copy, tmp_path / "out")
+    rows = _quarantined(tmp_path / "out")["bad_label_line"]
+    assert len(rows) == 1 and "a line of 100004 characters" in rows[0]["detail"] and len(rows[0]["key"]) < 80
+    assert result.counts["written"] == 32 and result.counts["input"] == 33

@@ -111,3 +111,28 @@ def test_a_missing_shard_and_a_fifo_named_like_one(dataset_copy):
 def test_the_clean_dataset_has_no_problem(small_dataset):
     report = verify(str(small_dataset / "manifest.json"))
     assert report.ok and report.samples == _manifest(small_dataset)["counts"]["written"], report.problems
+
+
+def test_inspect_and_report_read_shards_only_through_the_checked_reader(dataset_copy, tmp_path):
+    """A shard that is a symlink out of the dataset, or whose bytes changed, is never drawn."""
+    manifest = _manifest(dataset_copy)
+    table = pq.read_table(dataset_copy / "index.parquet", columns=["key", "shard"]).to_pylist()
+    first = table[0]
+    outside = tmp_path / "elsewhere.tar"
+    shard = dataset_copy / first["shard"]
+    outside.write_bytes(shard.read_bytes())
+    shard.unlink()
+    shard.symlink_to(outside)
+    png = tmp_path / "k.png"
+    run = subprocess.run([PIPELINE, "inspect", str(dataset_copy / "manifest.json"), "--key", first["key"], "--out",
+                          str(png)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1 and "outside the dataset" in run.stderr and not png.exists(), run.stderr
+    shard.unlink()
+    data = bytearray(outside.read_bytes())
+    data[700] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    run = subprocess.run([PIPELINE, "report", str(dataset_copy / "manifest.json"), "--out", str(tmp_path / "r")],
+                         capture_output=True, text=True, timeout=300)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 1 and len(lines) == 1 and "corrupted shard" in lines[0], run.stderr
+    assert manifest["shards"][0]["url"] in lines[0] or first["shard"] in lines[0]

@@ -12,10 +12,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from pipeline.members import read, write
-from pipeline.members.read import MemberError, decode_image_into, image_shape, last_extension
+from pipeline.members.read import MemberError, decode_image_into, decode_npy, image_shape, last_extension, read_npz
 
-__all__ = ["FORMATS", "MemberError", "MemberFormat", "decode_image_into", "decode_member", "encode_member",
-           "image_shape"]
+__all__ = ["FORMATS", "MemberError", "MemberFormat", "decode_image_into", "decode_member", "decode_npy",
+           "encode_member", "image_shape", "read_npz"]
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ import functools
 import io
 import json
 import math
+import zipfile
 
 import cv2
 import numpy as np
@@ -78,9 +79,50 @@ def _npy_header(prefix: bytes) -> tuple[tuple, bool, np.dtype, int]:
     return shape, fortran, dtype, f.tell()
 
 
+MAX_ARRAY_BYTES = 256 << 20  # one array of an .npz: far above any stage's (a CVFM field plane at DReSS-D's size: 4 MB)
+
+
 def decode_npz(ext: str, data: bytes, rgb: bool = False) -> dict[str, np.ndarray]:
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    return read_npz(data, f"member .{ext}")
+
+
+def read_npz(data: bytes, what: str, max_array_bytes: int = MAX_ARRAY_BYTES) -> dict[str, np.ndarray]:
+    """The arrays of an .npz, each sized from its header before a byte of it is allocated: an array
+    larger than ``max_array_bytes``, one whose header and zip entry disagree on its size (a small
+    file that declares a huge array), object arrays and entries that are not .npy are refused."""
+    arrays = {}
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            for info in z.infolist():
+                if not info.filename.endswith(".npy"):
+                    raise MemberError(f"{what}: entry {info.filename!r} is not a .npy array")
+                with z.open(info) as f:
+                    arrays[info.filename[: -len(".npy")]] = _bounded_npy(f, info, what, max_array_bytes)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError) as err:
+        raise MemberError(f"{what}: not a readable .npz ({err})") from None
+    return arrays
+
+
+def _bounded_npy(f, info: zipfile.ZipInfo, what: str, max_bytes: int) -> np.ndarray:
+    try:
+        version = np.lib.format.read_magic(f)
+        shape, fortran, dtype = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                 else np.lib.format.read_array_header_2_0)(f)
+    except ValueError as err:
+        raise MemberError(f"{what}: {info.filename} has no valid .npy header ({err})") from None
+    if dtype.hasobject:
+        raise MemberError(f"{what}: {info.filename} holds Python objects (a pickle); refused")
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes > max_bytes:
+        raise MemberError(f"{what}: {info.filename} declares {shape} {dtype} ({nbytes} bytes), more than the "
+                          f"{max_bytes} bytes an array may have; refused before allocating it")
+    if info.file_size != f.tell() + nbytes:
+        raise MemberError(f"{what}: {info.filename} declares {shape} {dtype} ({nbytes} bytes) but its zip entry "
+                          f"holds {info.file_size - f.tell()}")
+    body = f.read(nbytes)
+    if len(body) != nbytes:
+        raise MemberError(f"{what}: {info.filename} ends after {len(body)} of its {nbytes} bytes")
+    return np.frombuffer(body, dtype=dtype).reshape(shape, order="F" if fortran else "C")
 
 
 def image_shape(ext: str, data: bytes) -> tuple[int, int, int]:

@@ -143,12 +143,21 @@ def file_names(fs, folder: str) -> set[str]:
     return {p.rsplit("/", 1)[-1] for p in fs.ls(folder, detail=False)}
 
 
+MAX_LABEL_FILE_BYTES = 256 << 20  # VIGOR's largest split file is about 7 MB
+MAX_LABEL_LINE = 4096  # characters; a real line is about 250 (VIGOR) or 90 (DReSS-D)
+
+
 def read_label_text(fs, path: str) -> str:
     """A label file's text as real files come: UTF-8 with or without a byte-order mark (which would
     otherwise glue itself to the first name), CRLF or LF line ends; undecodable bytes are replaced
-    so the line that holds them fails to parse and is quarantined with its file and line."""
+    so the line that holds them fails to parse and is quarantined with its file and line. At most
+    ``MAX_LABEL_FILE_BYTES`` are read: a larger file (an endless device behind the name) is a
+    LayoutError naming it."""
     with fs.open(path, "rb") as f:
-        return f.read().decode("utf-8-sig", errors="replace")
+        data = f.read(MAX_LABEL_FILE_BYTES + 1)
+    if len(data) > MAX_LABEL_FILE_BYTES:
+        raise LayoutError(f"{path}: larger than {MAX_LABEL_FILE_BYTES} bytes; not a label file")
+    return data.decode("utf-8-sig", errors="replace")
 
 
 SAFE_KEY = re.compile(r"[A-Za-z0-9_-]+")
@@ -190,11 +199,13 @@ def collect_entries(city: str, label_lines, parse, quarantine: list, accept: set
                 continue
             where = f"{path}:{lineno}"
             try:
+                if len(line) > MAX_LABEL_LINE:
+                    raise ValueError(f"a line of {len(line)} characters (a label line has at most {MAX_LABEL_LINE})")
                 pano, panoid, payload = parse(line)
             except ValueError as err:
                 inputs += 1
                 reason = "bad_label_value" if isinstance(err, LabelValueError) else "bad_label_line"
-                quarantine.append(QuarantineRow(f"{city}:{line.split()[0]}", where, reason, f"{where}: {err}"))
+                quarantine.append(QuarantineRow(f"{city}:{line.split()[0][:64]}", where, reason, f"{where}: {err}"))
                 continue
             key = f"{city}_{panoid}"
             if (counted := refuse_unsafe_key(key, where, refused, quarantine)) is not None:
