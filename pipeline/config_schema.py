@@ -4,7 +4,8 @@ The same check serves ``--config`` files and ``--set`` overrides:
 - a key the defaults do not have is refused, with the closest known key suggested;
 - a value must have its default's type: booleans are booleans, integers integers (a float default
   takes an integer too), strings strings, lists lists, sections sections; a default of ``auto``
-  takes ``auto`` or an integer >= 1; a default of ``null`` takes a string, a number or ``null``;
+  takes a string (``auto``, a split name) or an integer >= 0 (``model.ffn_dim: 0`` is twice d_model); ``null``
+  takes a string, a number or ``null``;
 - every number is finite (no NaN, no infinity), in lists too;
 - ``RULES`` bound the keys whose range matters to the bytes written (sizes, GSD, fractions).
 """
@@ -74,7 +75,7 @@ def _type_problem(dotted: str, value, default) -> str | None:
     if isinstance(default, bool):
         return None if isinstance(value, bool) else "true or false"
     if default == "auto":
-        return None if value == "auto" or (is_int and value >= 1) else "'auto' or an integer >= 1"
+        return None if isinstance(value, str) or (is_int and value >= 0) else "'auto', a name or an integer >= 0"
     if dotted in NUMBER_OR_STRING:
         return None if isinstance(value, (str, int, float)) and not isinstance(value, bool) else "a string or a number"
     if isinstance(default, int):

@@ -47,7 +47,7 @@ def check_shard(dataset: Dataset, shard: dict, decode: bool = True) -> tuple[lis
     except FileNotFoundError:
         return keys, f"{url}: missing (the manifest lists {shard['bytes']} bytes)"
     except (UserError, OSError) as err:
-        return keys, f"{url}: could not be read ({str(err).splitlines()[0][:200]})"
+        return keys, f"{url}: could not be read ({str(err).splitlines()[0][:600]})"
     if len(data) != shard["bytes"]:
         return keys, f"{url}: {len(data)} bytes, manifest says {shard['bytes']}"
     digest = hashlib.sha256(data).hexdigest()

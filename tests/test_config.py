@@ -67,3 +67,12 @@ def test_the_cli_refuses_a_bad_value_in_one_line_before_any_work(tmp_path):
     assert run.returncode == 1 and run.stderr.strip().splitlines() == [
         "Error: --set shard_size=-1: shard_size = -1: expected a number >= 1"], run.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_every_shipped_config_passes_the_schema():
+    from pipeline.config import CONFIG_DIR
+
+    for path in sorted(CONFIG_DIR.glob("train/*.yaml")):
+        assert load_config("train/vigor", str(path))["model"], path
+    for dataset in ("vigor", "dressd", "cvfm"):
+        assert load_config(dataset, str(CONFIG_DIR / f"{dataset}.yaml"))["dataset"] == dataset
