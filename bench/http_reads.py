@@ -3,7 +3,7 @@ standard library's client under the network policy: timeout, retries, short-body
 aiohttp streamed read it replaced (``block_size=0``, as before issue 23), and the same files from local
 disk (the floor). Files of random bytes, read whole, as the stream fetches a shard.
 
-    .venv/bin/python bench/http_reads.py [--files 12] [--mb 16] [--rounds 3] [--work /tmp/vb-bench-http]
+    .venv/bin/python -m bench.http_reads [--files 12] [--mb 16] [--rounds 3] [--work /tmp/vb-bench-http]
 """
 
 from __future__ import annotations
