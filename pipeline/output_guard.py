@@ -3,7 +3,7 @@
 Ownership (:func:`claim_output`): every folder a command creates carries ``.viewbridge-output.json``
 (which command made it, when). A new or empty folder is claimed; a non-empty folder without the
 marker belongs to someone else and is refused before anything in it is touched, by ``prepare``,
-``build-cvfm``, ``synth``, ``report`` and ``publish`` alike.
+``build-cvfm``, ``synth``, ``report``, ``audit-labels`` and ``publish`` alike.
 
 Policy (docs/architecture.md): ``prepare`` holds ``<out>/.prepare.lock`` while it runs. The file
 is created exclusively (``O_CREAT | O_EXCL``) and names the holder (host, pid, start time,
@@ -51,8 +51,12 @@ def claim_output(out: Path, command: str) -> None:
         raise ForeignFolderError(f"{out}: a non-empty folder that pipeline did not make (it has no {OWNER_MARKER}); "
                                  "nothing in it was changed. Choose a new or empty folder")
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(marker, {"made_by": "viewbridge", "command": command,
-                               "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    write_json_atomic(marker, owner_marker(command))
+
+
+def owner_marker(command: str) -> dict:
+    """The content of :data:`OWNER_MARKER` for a folder ``command`` makes."""
+    return {"made_by": "viewbridge", "command": command, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
 def _alive(pid: int) -> bool:

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from pipeline.atomic import write_bytes_atomic
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.manifest import TABLES
-from pipeline.output_guard import OWNER_MARKER, claim_output
+from pipeline.output_guard import OWNER_MARKER, claim_output, owner_marker
 from pipeline.remote import is_local, local_path, read_url, with_retries
 from viewbridge.errors import UserError
 
@@ -60,7 +60,7 @@ def claim_destination(dest: str) -> None:
     if fs.exists(root) and fs.ls(root, detail=False):
         raise PublishError(f"{dest}: holds files that pipeline did not publish (no {OWNER_MARKER}); nothing there "
                            "was changed. Publish to a new or empty folder")
-    _write(f"{dest}/{OWNER_MARKER}", json.dumps({"made_by": "viewbridge", "command": "publish"}).encode())
+    _write(f"{dest}/{OWNER_MARKER}", json.dumps(owner_marker("publish")).encode())
 
 
 def content_path(relative: str, sha256: str) -> str:
