@@ -8,6 +8,11 @@ import click
 
 from pipeline.sources import PREPARE_DATASETS
 
+ALLOW_PARTIAL = click.option(
+    "--allow-partial", is_flag=True,
+    help="Accept a root where a city lacks some of its split files (a partial download); the missing files "
+         "are named in the summary, the manifest's source.missing_split_files and the report.")
+
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def main() -> None:
@@ -70,19 +75,22 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
 @click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
 @click.option("--dry-run", is_flag=True, help="Read the layout and labels, name what is missing, print the plan "
               "with bytes and time estimated from a few sampled inputs; write nothing.")
+@ALLOW_PARTIAL
 def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labels,
-            max_error_rate, stages, dinov2_path, depth_path, overwrite, no_progress, dry_run) -> None:
+            max_error_rate, stages, dinov2_path, depth_path, overwrite, no_progress, dry_run, allow_partial) -> None:
     """Preprocess a dataset into sharded WebDataset tars with Parquet indexes and a manifest."""
     overrides = tuple(overrides) + ((f"labels={labels}",) if labels else ())
     run_job(dataset=dataset, root=root, out=out, workers=workers, scheduler=scheduler, config_path=config_path,
             overrides=overrides, max_error_rate=max_error_rate, stages=stages, dinov2_path=dinov2_path,
-            depth_path=depth_path, overwrite=overwrite, no_progress=no_progress, dry_run=dry_run)
+            depth_path=depth_path, overwrite=overwrite, no_progress=no_progress, dry_run=dry_run,
+            allow_partial=allow_partial)
 
 
 def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str | None, overrides: tuple[str, ...],
             stages: str = "images", config_path: str | None = None, max_error_rate: float | None = None,
             dinov2_path: str | None = None, depth_path: str | None = None, overwrite: bool = False,
-            no_progress: bool = False, accept: set[str] | None = None, dry_run: bool = False) -> None:
+            no_progress: bool = False, accept: set[str] | None = None, dry_run: bool = False,
+            allow_partial: bool = False) -> None:
     """Shared body of `prepare` and `build-cvfm`: config, source, the Dask job, the summary."""
     from pipeline.config import load_config
     from pipeline.jobs import prepare as run_prepare
@@ -111,7 +119,7 @@ def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str |
 
     result = run_prepare(source, config, out, workers=workers, scheduler=scheduler,
                          overwrite=overwrite, progress=not no_progress, on_client=show_dashboard,
-                         stages=stage_list)
+                         stages=stage_list, allow_partial=allow_partial)
     click.echo(format_summary(result, dataset))
     if source.info.get("accept_list_unmatched"):
         click.echo(f"  accept list: {len(source.info['accept_list_unmatched'])} entries match no pair",
@@ -141,8 +149,9 @@ def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str |
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
 @click.option("--overwrite", is_flag=True)
 @click.option("--no-progress", is_flag=True)
+@ALLOW_PARTIAL
 def build_cvfm(root, out, max_distance, valid_distance, accept_list, fields_only, stages, dinov2_path, workers,
-               scheduler, overrides, overwrite, no_progress) -> None:
+               scheduler, overrides, overwrite, no_progress, allow_partial) -> None:
     """Build CVFM correspondence fields (ground pixel -> satellite pixel) from DReSS-D depth.
 
     Panoramas and crops are stored at the model's input sizes (FG2's 714 x 1428 and 630 px at
@@ -161,7 +170,8 @@ def build_cvfm(root, out, max_distance, valid_distance, accept_list, fields_only
     if fields_only and stages != "images":
         raise click.UsageError("--fields-only stores no images, so there is nothing for the model stages to read")
     run_job(dataset="cvfm", root=root, out=out, workers=workers, scheduler=scheduler, overrides=overrides,
-            stages=stages, dinov2_path=dinov2_path, overwrite=overwrite, no_progress=no_progress, accept=accept)
+            stages=stages, dinov2_path=dinov2_path, overwrite=overwrite, no_progress=no_progress, accept=accept,
+            allow_partial=allow_partial)
 
 
 @main.command()

@@ -30,6 +30,7 @@ from pipeline.output_guard import check_not_foreign, claim_output, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.sample_builder import BUILDERS, quarantine_from
 from pipeline.shards import read_json_object, write_json_atomic, write_tar
+from pipeline.sources.common import check_complete
 
 IMAGES = "images"
 
@@ -159,7 +160,7 @@ def dask_client(workers: int, scheduler: str | None):
 
 def warm_worker() -> None:
     """Import the tasks' modules once per worker, before any task is timed or run."""
-    import pipeline.jobs  # noqa: F401  (the task functions: webdataset, torch, OpenCV, fsspec, the stages)
+    import pipeline.jobs  # noqa: F401  (the task functions: torch, OpenCV, fsspec, the stages)
 
 
 def _has_bokeh() -> bool:
@@ -262,9 +263,12 @@ def _stage_markers(out: Path, stage: str, plans: list[ShardPlan], chash: str) ->
 
 def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
             scheduler: str | None = None, overwrite: bool = False, progress: bool = True,
-            on_client=None, stages: tuple[str, ...] = (IMAGES,)) -> PrepareResult:
-    """Run the images stage (resumed) and the requested model stages; write tables and manifest."""
+            on_client=None, stages: tuple[str, ...] = (IMAGES,), allow_partial: bool = False) -> PrepareResult:
+    """Run the images stage (resumed) and the requested model stages; write tables and manifest.
+
+    A root whose present cities lack split files is refused unless ``allow_partial``."""
     out = Path(out)
+    check_complete(source_index.info, allow_partial)
     hashes = stage_plan(config, stages)
     chash = config_hash(config)
     claim_output(out, "prepare")

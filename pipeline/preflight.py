@@ -17,6 +17,7 @@ from pipeline.model_stages import model_stage
 from pipeline.records import SPLIT_NAMES, BadInput
 from pipeline.sample_builder import BUILDERS
 from pipeline.shards import tar_bytes
+from pipeline.sources.common import missing_split_lines
 
 
 def shard_file_bytes(members: float) -> int:
@@ -72,6 +73,7 @@ def preflight(source_index, config: dict, stages: tuple[str, ...], workers: int,
             source_index.info.get("label_folder"), "cities": source_index.info.get("cities", []),
             "missing_cities": source_index.info.get("missing_cities", []),
             "missing_splits": source_index.info.get("missing_splits", []),
+            "missing_split_files": missing_split_lines(source_index.info),
             "missing_files": [q.detail for q in missing],
             "quarantined": dict(Counter(q.reason for q in source_index.quarantine)),
             "stages": {"images": {"bytes_per_sample": images["bytes"], "seconds_per_sample": images["seconds"],
@@ -100,6 +102,9 @@ def format_plan(plan: dict) -> str:
              "  per split: " + ", ".join(f"{k} {v}" for k, v in plan["per_split"].items())]
     if plan["missing_splits"]:
         lines.append(f"  splits with no city present: {', '.join(plan['missing_splits'])}")
+    if plan["missing_split_files"]:
+        lines.append("  split files missing (partial download; prepare refuses it without --allow-partial):")
+        lines += [f"    {line}" for line in plan["missing_split_files"]]
     if plan["quarantined"]:
         lines.append("  would be quarantined: " + ", ".join(f"{k} {v}" for k, v in sorted(plan["quarantined"].items())))
     lines += [f"    missing: {d}" for d in plan["missing_files"][:20]]

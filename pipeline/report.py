@@ -19,6 +19,7 @@ from pipeline.atomic import write_image_atomic
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.inspect_sample import draw_cvfm, draw_panorama, draw_satellite, read_sample, stored_images
 from pipeline.output_guard import claim_output
+from pipeline.sources.common import missing_split_lines
 from pipeline.stages.cvfm import decode_field
 
 FULL_SIZE = {"vigor": (105214, "VIGOR's 105,214 panoramas"), "cvfm": (32509, "the paper's 32,509 CVFM pairs")}
@@ -114,6 +115,9 @@ def build_report(source: str | Dataset, out: str | Path, audit_dir: str | None =
     verdict = ("counts reconcile: input = written + quarantined, and the tables agree" if reconciled
                else "counts do not reconcile")
     parts.append(f'<p class="{"ok" if reconciled else "bad"}" data-check="reconciled">{verdict}</p>')
+    if lacking := missing_split_lines(manifest["source"]):
+        parts.append('<p class="bad" data-check="partial">Partial download (--allow-partial): split files '
+                     f"missing: {html.escape('; '.join(lacking))}</p>")
     cities = sorted({r["city"] for r in index})
     roles = ("train", "val", "test")
     rows = [[c] + [sum(1 for r in index if r["city"] == c and r.get(p) == role) for p in ("same_area", "cross_area")

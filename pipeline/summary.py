@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pipeline.sources.common import missing_split_lines
+
 
 def format_summary(result, dataset: str) -> str:
     c = result.counts
@@ -29,6 +31,9 @@ def format_summary(result, dataset: str) -> str:
         lines.append(f"  absent cities: {', '.join(result.info['missing_cities'])}")
     if result.info.get("missing_splits"):
         lines.append(f"  absent protocol splits: {', '.join(result.info['missing_splits'])}")
+    lacking = missing_split_lines(result.info)
+    if lacking:
+        lines.append("  split files missing (--allow-partial): " + "; ".join(lacking))
     if result.manifest_path:
         lines.append(f"  manifest: {result.manifest_path}")
     else:

@@ -14,7 +14,7 @@ import pytest
 from pipeline.sources.vigor import LayoutError, read_vigor
 from pipeline.stream import open_stream
 from pipeline.verify import verify
-from tests.conftest import run_prepare, small_config
+from tests.conftest import SMALL, run_prepare, small_config
 
 LABELS = "splits__corrected"
 
@@ -276,3 +276,25 @@ def test_an_overlong_label_line_is_one_quarantine_row(world_copy, tmp_path):
     rows = _quarantined(tmp_path / "out")["bad_label_line"]
     assert len(rows) == 1 and "a line of 100004 characters" in rows[0]["detail"] and len(rows[0]["key"]) < 80
     assert result.counts["written"] == 32 and result.counts["input"] == 33
+
+
+def test_a_city_without_its_train_split_file_is_named_and_refused_unless_allowed(world_copy, tmp_path):
+    """One city's same-area train file missing: its training panoramas would leave the split without a
+    word. The dry run names the file, the job refuses, ``--allow-partial`` records it in the manifest."""
+    (world_copy / "splits__corrected" / "Chicago" / "same_area_balanced_train__corrected.txt").unlink()
+    cli = [str(Path(sys.executable).parent / "pipeline"), "prepare", "--dataset", "vigor", "--root", str(world_copy),
+           "--workers", "1", "--no-progress", *[a for s in SMALL for a in ("--set", s)]]
+    expected = "splits__corrected/Chicago/same_area_balanced_train.txt"
+    dry = subprocess.run([*cli, "--out", str(tmp_path / "dry"), "--dry-run"], capture_output=True, text=True)
+    assert dry.returncode == 0 and expected in dry.stdout and "--allow-partial" in dry.stdout
+    refused = subprocess.run([*cli, "--out", str(tmp_path / "out")], capture_output=True, text=True)
+    assert refused.returncode == 1 and "Traceback" not in refused.stderr
+    assert expected in refused.stderr and "--allow-partial" in refused.stderr and len(refused.stderr.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+    allowed = subprocess.run([*cli, "--out", str(tmp_path / "out"), "--allow-partial"], capture_output=True, text=True)
+    assert allowed.returncode == 0, allowed.stderr
+    assert expected in allowed.stdout
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert [Path(p).name for p in manifest["source"]["missing_split_files"]["Chicago"]] == [
+        "same_area_balanced_train.txt"]
+    assert list(manifest["source"]["missing_split_files"]) == ["Chicago"]

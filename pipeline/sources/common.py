@@ -54,6 +54,7 @@ class LabelScan:
     present: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     label_files: dict[str, str] = field(default_factory=dict)
+    missing_split_files: dict[str, list[str]] = field(default_factory=dict)  # city present -> files it lacks
     _fingerprint: Any = field(default_factory=hashlib.sha256, repr=False)
 
     def add_labels(self, role: str, path: str, lines: list[str], digested: str) -> tuple[str, str, list[str]]:
@@ -65,9 +66,15 @@ class LabelScan:
         self.label_files[path] = digest.hexdigest()
         return role, path, lines
 
+    def lacks(self, city: str, paths: list[str]) -> None:
+        """A city that is present lacks these split files (a partial download: its panoramas would
+        change role without them)."""
+        if paths:
+            self.missing_split_files[city] = paths
+
     def info(self, label_folder: str) -> dict:
         return {"root": self.root, "label_folder": label_folder, "cities": self.present,
-                "missing_cities": self.missing,
+                "missing_cities": self.missing, "missing_split_files": self.missing_split_files,
                 "missing_splits": missing_protocol_splits(self.present, self.cross_train, self.cross_test),
                 "split_fingerprint": self._fingerprint.hexdigest(), "label_files": self.label_files}
 
@@ -124,6 +131,24 @@ def protocol_roles(key: str, city: str, same_area: str, in_cross_area: bool,
         else:
             roles["cross_area"] = "test"
     return roles
+
+
+class PartialDownloadError(UserError):
+    pass
+
+
+def missing_split_lines(info: dict) -> list[str]:
+    """One line per present city that lacks split files: ``<City>: <file>, <file>``."""
+    return [f"{city}: {', '.join(paths)}" for city, paths in (info.get("missing_split_files") or {}).items()]
+
+
+def check_complete(info: dict, allow_partial: bool) -> None:
+    """Refuse a root where a present city lacks split files, unless ``allow_partial``: each such
+    panorama would silently move to another split (or out of one)."""
+    if (lines := missing_split_lines(info)) and not allow_partial:
+        files = "; ".join(lines)
+        raise PartialDownloadError(f"{info.get('root')}: partial download, split files missing ({files}); "
+                                   "their panoramas would change split. Download them, or pass --allow-partial")
 
 
 def missing_protocol_splits(present: list[str], cross_train: tuple[str, ...], cross_test: tuple[str, ...]) -> list:

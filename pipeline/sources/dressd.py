@@ -71,13 +71,15 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
         scan.present.append(city)
         panos = common.file_names(fs, common.join(base, city, "panorama"))
         sat_dirs = common.file_names(fs, common.join(base, city, "sat_img"))
-        label_lines = []
+        label_lines, lacking = [], []
         for role, name in SPLIT_FILES.items():
             path = common.join(split_folder, f"{name}.txt")
             if not fs.isfile(path):
+                lacking.append(path)
                 continue
             text = common.read_label_text(fs, path)
             label_lines.append(scan.add_labels(role, path, text.splitlines(), text))
+        scan.lacks(city, lacking)
         entries, counted = common.collect_entries(city, label_lines, functools.partial(_parse_entry, city=city),
                                                   quarantine, accept, accepted)
         inputs += counted

@@ -107,6 +107,7 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
             scan.missing.append(city)
             continue
         scan.present.append(city)
+        scan.lacks(city, [join(city_folder, f"{LABEL_FILES[role]}.txt") for role, f in files.items() if f is None])
         panos = file_names(fs, join(base, city, "panorama"))
         sats = file_names(fs, join(base, city, "satellite"))
         label_lines = [scan.add_labels(role, *files[role], "\n".join(files[role][1]))
