@@ -10,8 +10,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.config_schema import ConfigError, check_config, check_value
-
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+from pipeline.resources import CONFIG_DIR
 
 
 def load_config(dataset: str, path: str | None = None, overrides: tuple[str, ...] = ()) -> dict:

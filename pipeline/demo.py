@@ -12,6 +12,7 @@ from pipeline.inspect_sample import inspect_cvfm, inspect_images
 from pipeline.jobs import prepare
 from pipeline.models import make_tiny_models
 from pipeline.predict_matches import PredictOptions, predict, write_sparse
+from pipeline.resources import CONFIG_DIR
 from pipeline.sources import read_source
 from pipeline.summary import format_summary
 from pipeline.synth.dressd_layout import write_dressd_world
@@ -23,7 +24,7 @@ SMALL = ("shard_size=8", "pano.height=256", "pano.width=512", "sat.size=256", "s
          "dinov2.pano_input=[182,364]", "dinov2.sat_input=[182,182]", "height.size=64")
 CVFM_SMALL = ("shard_size=6", "pano.height=256", "pano.width=512", "dinov2.pano_input=[182,364]",
               "dinov2.sat_input=[182,182]")
-TINY_TRAIN = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.yaml")
+TINY_TRAIN = str(CONFIG_DIR / "train" / "tiny.yaml")
 
 
 def _prepare(dataset: str, world: Path, out: Path, overrides: tuple, workers: int, stages=("images",),

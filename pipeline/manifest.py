@@ -5,17 +5,16 @@ from __future__ import annotations
 import hashlib
 import json
 from collections import Counter
-from pathlib import Path
 
 import jsonschema
 
 import pipeline
 from pipeline.records import SPLIT_NAMES
 from pipeline.remote import NotRegularFileError, RemoteReadError, check_relative_url, read_url
+from pipeline.resources import SCHEMA_PATH
 from viewbridge.errors import UserError
 
 FORMAT = "viewbridge-shards/1"
-SCHEMA_PATH = Path(__file__).resolve().parents[1] / "manifests" / "manifest.schema.json"
 MAX_MANIFEST_BYTES = 256 << 20  # read at most this much (+1) of a manifest: an endless body is refused
 INDEX_COLUMNS = ["key", "shard", "group", "city", "lat", "lon", "cam_x", "cam_y", "gsd", "yaw"]
 
