@@ -215,9 +215,13 @@ def remove_temp_files(out: Path) -> None:
             p.unlink(missing_ok=True)
 
 
-def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, str]:
-    """{model stage: its hash} for the requested model stages; checks their weights first."""
-    hashes = {}
+def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, dict]:
+    """{model stage: its facts} for the requested model stages; checks their weights first.
+
+    The facts (``hash``, and what made the stage: its config ``section``, ``weights``,
+    ``weights_sha256``, the weights' ``model_config``) go into every commit marker, so a stage
+    carried over by a later run is described from its markers, not from that run's config."""
+    facts = {}
     for stage in stages:
         if stage == IMAGES:
             continue
@@ -225,15 +229,17 @@ def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, str]:
         weights = config[stage]["weights"]
         if not weights:
             raise models.ModelError(f"stage {stage} needs a weights folder ({spec.weights_flag} PATH)")
-        spec.check_weights(weights)
-        hashes[stage] = stage_hash(config, stage, models.weights_sha256(weights))
-    return hashes
+        model_config = spec.check_weights(weights)
+        sha = models.weights_sha256(weights)
+        facts[stage] = {"hash": stage_hash(config, stage, sha), "section": config[stage], "weights": weights,
+                        "weights_sha256": sha, "model_config": model_config}
+    return facts
 
 
 def _submit_model_stage(client, stage: str, plans: list[ShardPlan], config: dict, out: Path,
-                        shash: str, workers: int):
+                        facts: dict, workers: int):
     resource = config["models"].get("resource")
-    return [client.submit(build_model_shard, p.name, p.group, stage, config, str(out), shash, workers,
+    return [client.submit(build_model_shard, p.name, p.group, stage, config, str(out), facts, workers,
                           key=f"{stage}-{p.name}", pure=False, retries=3,
                           resources={resource: 1} if resource else None) for p in plans]
 
@@ -269,7 +275,7 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
     A root whose present cities lack split files is refused unless ``allow_partial``."""
     out = Path(out)
     check_complete(source_index.info, allow_partial)
-    hashes = stage_plan(config, stages)
+    facts = stage_plan(config, stages)
     chash = config_hash(config)
     claim_output(out, "prepare")
     with output_lock(out, config["dataset"], chash):
@@ -277,19 +283,19 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
             clean_output(out)
         else:
             check_not_foreign(out, config["dataset"], chash, source_index.info)
-        return _prepare_locked(source_index, config, out, workers, scheduler, progress, on_client, hashes, chash)
+        return _prepare_locked(source_index, config, out, workers, scheduler, progress, on_client, facts, chash)
 
 
 def _prepare_locked(source_index, config: dict, out: Path, workers: int, scheduler: str | None, progress: bool,
-                    on_client, hashes: dict[str, str], chash: str) -> PrepareResult:
+                    on_client, facts: dict[str, dict], chash: str) -> PrepareResult:
     """The body of :func:`prepare`, run while this job holds the output folder's lock."""
     plans = plan_shards(source_index.samples, int(config["shard_size"]))
     markers: dict[str, dict] = {p.name: m for p in plans if (m := load_committed(out, IMAGES, p, chash))}
     todo = [p for p in plans if p.name not in markers]
     model_markers: dict[str, dict[str, dict]] = {}
     model_todo: dict[str, list[ShardPlan]] = {}
-    for stage, shash in hashes.items():
-        model_markers[stage] = {p.name: m for p in plans if (m := load_committed(out, stage, p, shash))}
+    for stage, stage_facts in facts.items():
+        model_markers[stage] = {p.name: m for p in plans if (m := load_committed(out, stage, p, stage_facts["hash"]))}
         model_todo[stage] = [p for p in plans if p.name not in model_markers[stage]]
     started = ready = finished = time.perf_counter()
     processed = 0
@@ -303,8 +309,7 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
             processed = sum(len(p.samples) for p in todo)
             for stage, plans_left in model_todo.items():
                 plans_left = [p for p in plans_left if markers[p.name]["shard"]]
-                futures = _submit_model_stage(client, stage, plans_left, config, out, hashes[stage],
-                                              workers)
+                futures = _submit_model_stage(client, stage, plans_left, config, out, facts[stage], workers)
                 total = sum(markers[p.name]["nsamples"] for p in plans_left)
                 for m in _collect(futures, total, stage, progress, lambda m: m["nsamples"]):
                     model_markers[stage][m["name"]] = m
@@ -314,6 +319,7 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
     for stage in STAGES:  # stages computed by earlier runs stay part of the dataset
         if stage not in model_markers and (found := _stage_markers(out, stage, plans, chash)):
             model_markers[stage] = found
+    model_markers = {s: model_markers[s] for s in STAGES if s in model_markers}  # the registry's order, always
     ordered = [markers[p.name] for p in plans]
     stage_ordered = {s: [ms[p.name] for p in plans if p.name in ms] for s, ms in model_markers.items()}
     dropped = {k for ms in stage_ordered.values() for m in ms for k in m["missing_keys"]}

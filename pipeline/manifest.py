@@ -51,15 +51,15 @@ class ManifestError(UserError):
 VIGOR_PANORAMAS = 105_214
 
 
-def stage_fields(config: dict, stage: str, markers: list[dict]) -> dict:
-    """`fields` entries of a model stage (its own description), with what made them."""
+def stage_fields(stage: str, markers: list[dict]) -> dict:
+    """`fields` entries of a model stage (its own description), with what made them, as its commit
+    markers recorded it (a stage carried over from an earlier run keeps its facts)."""
     from pipeline.model_stages import model_stage
-    from pipeline.models import weights_sha256
 
-    cfg = config[stage]
-    common = {"stage": stage, "model": cfg["weights"], "weights_sha256": weights_sha256(cfg["weights"]),
-              "config_hash": markers[0]["config_hash"] if markers else None}
-    return model_stage(stage).describe(cfg, common, markers)
+    first = markers[0]
+    common = {"stage": stage, "model": first["weights"], "weights_sha256": first["weights_sha256"],
+              "config_hash": first["config_hash"]}
+    return model_stage(stage).describe(first["section"], common, markers)
 
 
 def bytes_per_sample(markers: list[dict], stage_markers: dict[str, list[dict]], written: int) -> dict:
@@ -89,7 +89,7 @@ def image_fields(config: dict) -> dict:
 def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], counts: dict,
                    by_reason: dict, stage_markers: dict[str, list[dict]] | None = None) -> dict:
     """The manifest of the shards described by ``markers`` (images, in plan order) and stages."""
-    stage_markers = stage_markers or {}
+    stage_markers = {s: ms for s, ms in (stage_markers or {}).items() if ms}  # a stage with no shard says nothing
     entries = []
     for m in markers + [m for ms in stage_markers.values() for m in ms]:
         if m["shard"]:
@@ -104,7 +104,8 @@ def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], 
     if config["dataset"] == "cvfm":
         fields["cvfm.npz"] = CVFM_FIELD
     for stage, ms in stage_markers.items():
-        fields.update(stage_fields(config, stage, ms))
+        fields.update(stage_fields(stage, ms))
+    config = {**config, **{stage: ms[0]["section"] for stage, ms in stage_markers.items()}}  # what made each stage
     return {
         "format": FORMAT, "dataset": config["dataset"], "config": config, "config_hash": chash,
         "code_version": pipeline.__version__, "source": source, "fields": fields,

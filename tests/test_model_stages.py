@@ -2,6 +2,8 @@
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -15,7 +17,8 @@ from pipeline.models import ModelError, check_depth_anything
 from pipeline.shards import iter_samples
 from pipeline.stages import features
 from pipeline.stages.height import inverse_depth_to_height, layer_index, valid_mask
-from tests.conftest import model_config, run_prepare
+from pipeline.verify import verify
+from tests.conftest import MODEL_SMALL, SMALL, model_config, run_prepare
 
 STAGES = ("images", "dinov2", "height")
 
@@ -185,3 +188,33 @@ def test_non_finite_outputs_are_quarantined(vigor_world, tiny_models, tmp_path):
     assert result.by_reason == {"non_finite_output": 32}
     c = result.counts
     assert c["input"] == c["written"] + c["quarantined"] and c["written"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("first,second", [("dinov2", "height"), ("height", "dinov2")])
+def test_a_stage_added_later_keeps_the_first_ones_facts_and_bytes(vigor_world, tiny_models, tmp_path, first, second):
+    """`--stages images,A --A weights`, then `--stages images,B --B weights` into the same folder, as a
+    user adds a stage: only B's inputs given the second time, A carried over as it was made."""
+    flags = {"dinov2": ("--dinov2", tiny_models["dinov2"]), "height": ("--depth-model", tiny_models["depth-anything"])}
+    out = tmp_path / "ds"
+    sets = [a for s in (*SMALL, *MODEL_SMALL) for a in ("--set", s)]
+
+    def prepare_cli(stage: str) -> None:
+        run = subprocess.run([str(Path(sys.executable).parent / "pipeline"), "prepare", "--dataset", "vigor",
+                              "--root", str(vigor_world), "--out", str(out), "--workers", "1", "--no-progress",
+                              "--stages", f"images,{stage}", *flags[stage], *sets], capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr
+
+    prepare_cli(first)
+    before = json.loads((out / "manifest.json").read_text())
+    kept = {p: p.read_bytes() for stage in ("images", first) for p in sorted((out / "shards" / stage).rglob("*.tar"))}
+    prepare_cli(second)
+    after = json.loads((out / "manifest.json").read_text())
+    assert after["stages"] == ["images", *sorted((first, second), key=STAGES.index)]
+    assert {p: p.read_bytes() for p in kept} == kept
+    first_fields = {k: v for k, v in before["fields"].items() if v["stage"] == first}
+    assert {k: after["fields"][k] for k in first_fields} == first_fields  # weights hash, dtype, fidelity
+    assert after["config"][first] == before["config"][first]
+    assert {f["stage"] for f in after["fields"].values()} == set(STAGES)
+    report = verify(str(out / "manifest.json"))
+    assert report.ok, report.problems

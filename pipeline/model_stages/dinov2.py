@@ -49,7 +49,7 @@ def describe(cfg: dict, common: dict, markers: list[dict]) -> dict:
     cos_sum = sum(m["stats"].get("cos_sum", 0) for m in markers)
     fidelity = {"mean_cosine_to_fp32": cos_sum / max(tokens, 1),
                 "min_cosine_to_fp32": min((m["stats"].get("cos_min", 1.0) for m in markers), default=1.0)}
-    channels = int(models.check_dinov2(cfg["weights"])["hidden_size"])
+    channels = int(markers[0]["model_config"]["hidden_size"])
     out = {}
     for member, _, size_key, view in VIEWS:
         size = cfg[size_key]

@@ -46,9 +46,10 @@ def read_stored_images(path: Path) -> list[tuple[str, dict]]:
     return samples
 
 
-def build_model_shard(name: str, group: str, stage: str, config: dict, out: str, shash: str,
+def build_model_shard(name: str, group: str, stage: str, config: dict, out: str, facts: dict,
                       workers: int) -> dict:
-    """The Dask task of one model stage for one shard; returns its commit marker."""
+    """The Dask task of one model stage for one shard; returns its commit marker, which records
+    the stage's ``facts`` (``jobs.stage_plan``)."""
     from pipeline.model_stages import model_stage
 
     out_dir = Path(out)
@@ -73,8 +74,8 @@ def build_model_shard(name: str, group: str, stage: str, config: dict, out: str,
     size, sha = write_tar(out_dir / url, members) if members else (0, None)
     marker = {"shard": url if members else None, "name": name, "group": group, "stage": stage,
               "nsamples": len(samples) - len(missing), "bytes": size, "sha256": sha,
-              "config_hash": shash, "images_hash": config_hash(config), "missing_keys": missing,
-              "quarantine": quarantine,
-              "bytes_by_member": sizes, "stats": stats, "device": device}
+              "config_hash": facts["hash"], "images_hash": config_hash(config), "missing_keys": missing,
+              "quarantine": quarantine, "bytes_by_member": sizes, "stats": stats, "device": device,
+              **{k: facts[k] for k in ("section", "weights", "weights_sha256", "model_config")}}
     write_json_atomic(out_dir / "_commits" / stage / f"{name}.json", marker)
     return marker
