@@ -76,21 +76,24 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
 @click.option("--dry-run", is_flag=True, help="Read the layout and labels, name what is missing, print the plan "
               "with bytes and time estimated from a few sampled inputs; write nothing.")
 @ALLOW_PARTIAL
-def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labels,
-            max_error_rate, stages, dinov2_path, depth_path, overwrite, no_progress, dry_run, allow_partial) -> None:
+@click.option("--retry-quarantined/--keep-quarantined", default=True, show_default=True,
+              help="On a rerun, redo the shards holding samples quarantined for a transient reason (read_error) "
+                   "and their model stages; other shards stay byte-identical.")
+def prepare(dataset, root, out, workers, scheduler, config_path, overrides, labels, max_error_rate, stages,
+            dinov2_path, depth_path, overwrite, no_progress, dry_run, allow_partial, retry_quarantined) -> None:
     """Preprocess a dataset into sharded WebDataset tars with Parquet indexes and a manifest."""
     overrides = tuple(overrides) + ((f"labels={labels}",) if labels else ())
     run_job(dataset=dataset, root=root, out=out, workers=workers, scheduler=scheduler, config_path=config_path,
             overrides=overrides, max_error_rate=max_error_rate, stages=stages, dinov2_path=dinov2_path,
             depth_path=depth_path, overwrite=overwrite, no_progress=no_progress, dry_run=dry_run,
-            allow_partial=allow_partial)
+            allow_partial=allow_partial, retry_quarantined=retry_quarantined)
 
 
 def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str | None, overrides: tuple[str, ...],
             stages: str = "images", config_path: str | None = None, max_error_rate: float | None = None,
             dinov2_path: str | None = None, depth_path: str | None = None, overwrite: bool = False,
             no_progress: bool = False, accept: set[str] | None = None, dry_run: bool = False,
-            allow_partial: bool = False) -> None:
+            allow_partial: bool = False, retry_quarantined: bool = True) -> None:
     """Shared body of `prepare` and `build-cvfm`: config, source, the Dask job, the summary."""
     from pipeline.config import load_config
     from pipeline.jobs import prepare as run_prepare
@@ -119,7 +122,7 @@ def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str |
 
     result = run_prepare(source, config, out, workers=workers, scheduler=scheduler,
                          overwrite=overwrite, progress=not no_progress, on_client=show_dashboard,
-                         stages=stage_list, allow_partial=allow_partial)
+                         stages=stage_list, allow_partial=allow_partial, retry_quarantined=retry_quarantined)
     click.echo(format_summary(result, dataset))
     if source.info.get("accept_list_unmatched"):
         click.echo(f"  accept list: {len(source.info['accept_list_unmatched'])} entries match no pair",
@@ -391,7 +394,7 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant
 
 @main.command("evaluate")
 @click.option("--manifest", required=True)
-@click.option("--split", default="same_area/test", show_default=True, multiple=True)
+@click.option("--split", default=("same_area/test",), show_default=True, multiple=True)
 @click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
 @click.option("--orientation", default=("known",), multiple=True, show_default=True,
               help="known | unknown | 20 | 30 (repeatable)")

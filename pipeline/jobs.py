@@ -117,13 +117,20 @@ def read_marker(path: Path) -> dict | None:
     return marker if marker is not None and all(k in marker for k in needed) else None
 
 
-def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str) -> dict | None:
+TRANSIENT_REASONS = frozenset({"read_error"})  # quarantined for a failure that another try may not meet
+
+
+def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str, retry_transient: bool = False) -> dict | None:
     """The shard's marker if it is complete and made with this config, else None.
 
     A kept tar is re-hashed: a shard changed in place (same size, other bytes) is redone, not kept.
+    With ``retry_transient``, a shard that quarantined a sample for a transient reason (a read error
+    that outlasted the retries) is redone too, so a rerun re-attempts exactly those samples' shards.
     """
     marker = read_marker(marker_path(out, stage, plan))
     if marker is None or marker["config_hash"] != chash:
+        return None
+    if retry_transient and any(q.get("reason") in TRANSIENT_REASONS for q in marker.get("quarantine", [])):
         return None
     if marker["shard"] is not None:
         tar = out / marker["shard"]
@@ -236,10 +243,11 @@ def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, dict]:
     return facts
 
 
-def _submit_model_stage(client, stage: str, plans: list[ShardPlan], config: dict, out: Path,
-                        facts: dict, workers: int):
+def _submit_model_stage(client, stage: str, plans: list[ShardPlan], images: dict[str, dict], config: dict,
+                        out: Path, facts: dict, workers: int):
     resource = config["models"].get("resource")
-    return [client.submit(build_model_shard, p.name, p.group, stage, config, str(out), facts, workers,
+    return [client.submit(build_model_shard, p.name, p.group, stage, config, str(out),
+                          {**facts, "images_sha256": images[p.name]["sha256"]}, workers,
                           key=f"{stage}-{p.name}", pure=False, retries=3,
                           resources={resource: 1} if resource else None) for p in plans]
 
@@ -256,23 +264,33 @@ def _collect(futures, total: int, desc: str, progress: bool, count) -> list[dict
     return markers
 
 
-def _stage_markers(out: Path, stage: str, plans: list[ShardPlan], chash: str) -> dict | None:
-    """Markers of an earlier run of ``stage`` that cover every shard of this images stage."""
+def _stage_markers(out: Path, stage: str, plans: list[ShardPlan], chash: str, images: dict[str, dict]) -> dict | None:
+    """Markers of an earlier run of ``stage`` that cover every shard of this images stage, each
+    made from the images shard that is there now."""
     found = {}
     for p in plans:
         m = read_marker(marker_path(out, stage, p))
-        if m is None or m.get("images_hash") != chash:
+        if m is None or m.get("images_hash") != chash or not _made_from(m, images[p.name]):
             return None
         found[p.name] = m
     return found
 
 
+def _made_from(stage_marker: dict, images_marker: dict) -> bool:
+    """Whether a model-stage shard was computed from this images shard (markers written before
+    ``images_sha256`` was recorded are taken as such)."""
+    return stage_marker.get("images_sha256", images_marker["sha256"]) == images_marker["sha256"]
+
+
 def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
             scheduler: str | None = None, overwrite: bool = False, progress: bool = True,
-            on_client=None, stages: tuple[str, ...] = (IMAGES,), allow_partial: bool = False) -> PrepareResult:
+            on_client=None, stages: tuple[str, ...] = (IMAGES,), allow_partial: bool = False,
+            retry_quarantined: bool = True) -> PrepareResult:
     """Run the images stage (resumed) and the requested model stages; write tables and manifest.
 
-    A root whose present cities lack split files is refused unless ``allow_partial``."""
+    A root whose present cities lack split files is refused unless ``allow_partial``. A rerun redoes
+    the shards that quarantined a sample for a transient reason (``read_error``) unless
+    ``retry_quarantined`` is False; the model stages of a redone shard are redone with it."""
     out = Path(out)
     check_complete(source_index.info, allow_partial)
     facts = stage_plan(config, stages)
@@ -283,19 +301,23 @@ def prepare(source_index, config: dict, out: str | Path, workers: int = 2,
             clean_output(out)
         else:
             check_not_foreign(out, config["dataset"], chash, source_index.info)
-        return _prepare_locked(source_index, config, out, workers, scheduler, progress, on_client, facts, chash)
+        return _prepare_locked(source_index, config, out, workers, scheduler, progress, on_client, facts, chash,
+                               retry_quarantined)
 
 
 def _prepare_locked(source_index, config: dict, out: Path, workers: int, scheduler: str | None, progress: bool,
-                    on_client, facts: dict[str, dict], chash: str) -> PrepareResult:
+                    on_client, facts: dict[str, dict], chash: str, retry_quarantined: bool) -> PrepareResult:
     """The body of :func:`prepare`, run while this job holds the output folder's lock."""
     plans = plan_shards(source_index.samples, int(config["shard_size"]))
-    markers: dict[str, dict] = {p.name: m for p in plans if (m := load_committed(out, IMAGES, p, chash))}
+    markers: dict[str, dict] = {p.name: m for p in plans
+                                if (m := load_committed(out, IMAGES, p, chash, retry_quarantined))}
     todo = [p for p in plans if p.name not in markers]
     model_markers: dict[str, dict[str, dict]] = {}
     model_todo: dict[str, list[ShardPlan]] = {}
     for stage, stage_facts in facts.items():
-        model_markers[stage] = {p.name: m for p in plans if (m := load_committed(out, stage, p, stage_facts["hash"]))}
+        model_markers[stage] = {p.name: m for p in plans if p.name in markers
+                                and (m := load_committed(out, stage, p, stage_facts["hash"]))
+                                and _made_from(m, markers[p.name])}
         model_todo[stage] = [p for p in plans if p.name not in model_markers[stage]]
     started = ready = finished = time.perf_counter()
     processed = 0
@@ -309,16 +331,20 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
             processed = sum(len(p.samples) for p in todo)
             for stage, plans_left in model_todo.items():
                 plans_left = [p for p in plans_left if markers[p.name]["shard"]]
-                futures = _submit_model_stage(client, stage, plans_left, config, out, facts[stage], workers)
+                futures = _submit_model_stage(client, stage, plans_left, markers, config, out, facts[stage], workers)
                 total = sum(markers[p.name]["nsamples"] for p in plans_left)
                 for m in _collect(futures, total, stage, progress, lambda m: m["nsamples"]):
                     model_markers[stage][m["name"]] = m
             finished = time.perf_counter()  # before the cluster shuts down
     seconds = finished - ready
     remove_temp_files(out)
-    for stage in STAGES:  # stages computed by earlier runs stay part of the dataset
-        if stage not in model_markers and (found := _stage_markers(out, stage, plans, chash)):
-            model_markers[stage] = found
+    stale = []
+    for stage in STAGES:  # stages computed by earlier runs stay part of the dataset, if made from these images
+        if stage not in model_markers and any(marker_path(out, stage, p).is_file() for p in plans):
+            if found := _stage_markers(out, stage, plans, chash, markers):
+                model_markers[stage] = found
+            else:
+                stale.append(stage)
     model_markers = {s: model_markers[s] for s in STAGES if s in model_markers}  # the registry's order, always
     ordered = [markers[p.name] for p in plans]
     stage_ordered = {s: [ms[p.name] for p in plans if p.name in ms] for s, ms in model_markers.items()}
@@ -343,7 +369,7 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
                          sum(m["bytes"] for m in ordered), seconds, ready - started, len(todo),
                          len(plans) - len(todo),
                          {**source_index.info, "error_rate": rate, "processed_samples": processed,
-                          "stages": [IMAGES, *stage_ordered],
+                          "stages": [IMAGES, *stage_ordered], "stale_stages": stale,
                           "storage": manifest_mod.storage(ordered, stage_ordered, counts["written"])})
 
 

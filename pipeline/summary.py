@@ -31,6 +31,9 @@ def format_summary(result, dataset: str) -> str:
         lines.append(f"  absent cities: {', '.join(result.info['missing_cities'])}")
     if result.info.get("missing_splits"):
         lines.append(f"  absent protocol splits: {', '.join(result.info['missing_splits'])}")
+    if result.info.get("stale_stages"):
+        lines.append(f"  left out, made from other images: {', '.join(result.info['stale_stages'])} "
+                     "(rerun with --stages images," + ",".join(result.info["stale_stages"]) + ")")
     lacking = missing_split_lines(result.info)
     if lacking:
         lines.append("  split files missing (--allow-partial): " + "; ".join(lacking))

@@ -10,10 +10,12 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.parse
 from collections import Counter, defaultdict
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 
 from pipeline.remote import RemoteReadError, ShardCache, read_url
@@ -44,7 +46,7 @@ class FaultyServer:
                 owner.requests[self.path] += 1
                 script = owner.scripts[self.path]
                 action = owner.always or (script.pop(0) if script else "ok")
-                file = owner.root / self.path.lstrip("/")
+                file = owner.root / urllib.parse.unquote(self.path).lstrip("/")
                 if not file.is_file():
                     self.send_error(404)
                     return
@@ -167,3 +169,48 @@ def test_a_cached_shard_changed_in_place_is_fetched_again(small_dataset, served,
     again = ShardCache(tmp_path / "cache").get(f"{server.url}/{shard['url']}", shard["sha256"], shard["bytes"])
     assert hashlib.sha256(again.read_bytes()).hexdigest() == shard["sha256"]
     assert server.requests["/" + shard["url"]] == 2
+
+
+def _source_with_one_served_panorama(world: Path, server: FaultyServer):
+    """The world's source index with one sample's panorama read from ``server`` (which serves the
+    world folder): the injected source file. Returns (index, that sample's key, its URL path)."""
+    from pipeline.sources.vigor import read_vigor
+    from tests.conftest import small_config
+
+    config = small_config()
+    source = read_vigor(str(world), config["labels"], config["semi_positives"], config["val_fraction"],
+                        config["split_seed"])
+    sample = sorted(source.samples, key=lambda s: s.key)[5]
+    path = "/" + str(Path(sample.pano_path).relative_to(world))
+    sample.pano_path = server.url + urllib.parse.quote(path)
+    return source, config, sample.key, urllib.parse.quote(path)
+
+
+@pytest.mark.slow
+def test_a_source_read_that_fails_is_retried_and_a_rerun_writes_what_stayed_quarantined(
+        vigor_world, served, fast_retries, monkeypatch, tmp_path):
+    from pipeline.jobs import prepare
+    from tests.conftest import shard_bytes
+
+    server = served(vigor_world)
+    source, config, key, path = _source_with_one_served_panorama(vigor_world, server)
+    server.scripts[path] = ["503"]  # fails once: the job's retry reads it
+    once = prepare(source, config, tmp_path / "once", workers=1, progress=False)
+    assert once.counts["quarantined"] == 0 and server.requests[path] == 2
+
+    monkeypatch.setenv("VIEWBRIDGE_RETRIES", "2")
+    out = tmp_path / "rerun"
+    server.scripts[path] = ["503"] * 2  # outlasts the retries of the first run
+    first = prepare(source, config, out, workers=1, progress=False)
+    assert first.by_reason == {"read_error": 1}
+    before = {name: ((out / name).stat().st_mtime_ns, data) for name, data in shard_bytes(out).items()}
+    second = prepare(source, config, out, workers=1, progress=False)  # the server answers now
+    assert second.counts["quarantined"] == 0 and second.shards_done == 1
+    after = shard_bytes(out)
+    changed = [name for name in after if before.get(name, (0, b""))[1] != after[name]]
+    assert len(changed) == 1
+    index = pq.read_table(out / "index.parquet").to_pylist()
+    assert [r["shard"] for r in index if r["key"] == key] == changed
+    kept = [name for name in after if name not in changed]
+    assert all((out / name).stat().st_mtime_ns == before[name][0] for name in kept)  # untouched, not rewritten
+    assert shard_bytes(out) == shard_bytes(tmp_path / "once")  # as if it had never failed

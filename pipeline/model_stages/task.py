@@ -76,6 +76,6 @@ def build_model_shard(name: str, group: str, stage: str, config: dict, out: str,
               "nsamples": len(samples) - len(missing), "bytes": size, "sha256": sha,
               "config_hash": facts["hash"], "images_hash": config_hash(config), "missing_keys": missing,
               "quarantine": quarantine, "bytes_by_member": sizes, "stats": stats, "device": device,
-              **{k: facts[k] for k in ("section", "weights", "weights_sha256", "model_config")}}
+              **{k: facts[k] for k in ("section", "weights", "weights_sha256", "model_config", "images_sha256")}}
     write_json_atomic(out_dir / "_commits" / stage / f"{name}.json", marker)
     return marker
