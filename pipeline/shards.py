@@ -124,3 +124,41 @@ def iter_samples(fileobj, url: str = "", select=None) -> Iterator[tuple[str, dic
             sample[ext] = tar.extractfile(info).read()  # ReadError when the member runs past the end
         if sample:
             yield key, sample
+
+
+def index_samples(fileobj, url: str = "", select=None) -> list[tuple[str, dict[str, tuple[int, int]]]]:
+    """(key, {ext: (offset, size)}) of a seekable tar's samples, in file order, from its headers only
+    (bodies are skipped with a seek), so a reader holds one sample at a time (:func:`read_spans`).
+    Same grouping and checks as :func:`iter_samples`."""
+    try:
+        tar = tarfile.open(fileobj=fileobj, mode="r:")
+    except tarfile.TarError as err:
+        raise tarfile.ReadError(f"{url or 'tar'}: not a readable tar ({err})") from None
+    samples: list[tuple[str, dict[str, tuple[int, int]]]] = []
+    with tar:
+        for info in tar:
+            if not info.isreg():
+                continue
+            k, ext = split_member(info.name)
+            if select is not None and not select(ext):
+                continue
+            if not samples or samples[-1][0] != k:
+                samples.append((k, {}))
+            spans = samples[-1][1]
+            if ext in spans:
+                raise DuplicateMemberError(f"{url or 'tar'}: member {info.name!r} appears twice (webdataset "
+                                           "refuses such a tar: which copy a reader keeps is undefined)")
+            spans[ext] = (info.offset_data, info.size)
+    return samples
+
+
+def read_spans(fileobj, spans: dict[str, tuple[int, int]], url: str = "") -> dict[str, bytes]:
+    """The members at ``spans`` (from :func:`index_samples`); a body cut short is a ReadError."""
+    out = {}
+    for ext, (offset, size) in spans.items():
+        fileobj.seek(offset)
+        data = fileobj.read(size)
+        if len(data) != size:
+            raise tarfile.ReadError(f"{url or 'tar'}: member .{ext} runs past the end of the file")
+        out[ext] = data
+    return out

@@ -1,26 +1,21 @@
 """Streaming loaders: a manifest URL and a split name -> batches of tensors for the model.
 
-Every sample of the split is seen exactly once per epoch across all ranks and workers: the
-epoch's shard order (seeded by seed and epoch) defines a sequence of N sample positions; rank r
-reads positions [r L, (r + 1) L) with L = ceil(N / world) (``even="pad"``: the last ranks wrap
-around and repeat at most world - 1 samples, flagged in ``batch["is_pad"]``) or L = N // world
-(``even="drop"``: at most world - 1 samples are left out). Each rank's range is cut into
-contiguous worker ranges; workers shuffle in a seeded buffer and batch. So every rank yields the
-same number of batches (DDP never hangs), and the order depends only on (seed, epoch).
-Resuming from ``state_dict()`` replays the deterministic stream without decoding what was
-already consumed.
+Every sample of the split is seen exactly once per epoch across all ranks and workers, in one
+global order per (seed, epoch) that ranks take round-robin by batch (pipeline/stream_order.py:
+padding, dropping, elastic resumption, worker independence). A worker reads one sample at a time
+from its shards (a tar's headers indexed once, members read by offset), with the next shards
+opened, fetched and verified ahead in a thread. Resuming from ``state_dict()`` starts at the first
+global batch not yet delivered, without decoding what was already consumed.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import math
 import os
-import random
 from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,9 +27,10 @@ from pipeline.dataset import Dataset
 from pipeline.manifest import load_manifest, shard_url
 from pipeline.members import MemberError, decode_image_into, decode_member, image_shape
 from pipeline.model_stages import stream_members
-from pipeline.remote import LocalVerifier, ShardCache, check_inside, check_relative_url, fetch_verified, is_local
-from pipeline.shards import iter_samples
+from pipeline.remote import LocalVerifier, ShardCache, check_inside, check_relative_url, default_stamp_dir, is_local
+from pipeline.shards import index_samples, read_spans
 from pipeline.stages.features import decode_tokens
+from pipeline.stream_order import EpochOrder, batch_ids, shard_order
 from viewbridge import geometry
 from viewbridge.errors import UserError
 
@@ -58,7 +54,8 @@ class StreamConfig:
     seed: int = 0
     orientation: str = "known"  # known | unknown | a limit in degrees such as "20" (+-20 deg)
     even: str = "pad"  # pad | drop
-    shuffle_buffer: int = 256
+    shuffle_buffer: int = 256  # the shuffle window: positions are permuted within windows of this many samples
+    prefetch_shards: int = 2  # shards each worker opens (fetches, verifies, indexes) ahead of the one it reads
     cache_dir: str | None = None
     cache_bytes: int | None = None
     allow_unsafe: bool = False
@@ -74,6 +71,7 @@ class StreamConfig:
             (_positive_int(self.batch_size), f"batch_size={self.batch_size!r}: expected an integer >= 1"),
             (_positive_int(self.decode_threads), f"decode_threads={self.decode_threads!r}: expected an integer >= 1"),
             (_positive_int(self.shuffle_buffer), f"shuffle_buffer={self.shuffle_buffer!r}: expected an integer >= 1"),
+            (_positive_int(self.prefetch_shards), f"prefetch_shards={self.prefetch_shards!r}: expected an int >= 1"),
             (self.verify in ("once", "always"), f"verify={self.verify!r}: expected 'once' or 'always'"),
             (self.even in ("pad", "drop"), f"even={self.even!r}: expected 'pad' or 'drop'"),
             (self.headings in ("random", "frozen"), f"headings={self.headings!r}: expected 'random' or 'frozen'"),
@@ -166,83 +164,6 @@ def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]
     return manifest, refs, members
 
 
-def buffer_shuffle(items: Iterator, size: int, rng: random.Random) -> Iterator:
-    """A seeded shuffle buffer: once ``size`` items are held, each new one releases a random held
-    item; the last ones come out in random order. Deterministic for the same ``rng`` seed."""
-    held: list = []
-    for item in items:
-        held.append(item)
-        if len(held) >= size:
-            k = rng.randrange(len(held))
-            held[k], held[-1] = held[-1], held[k]
-            yield held.pop()
-    rng.shuffle(held)
-    yield from held
-
-
-def epoch_order(refs: list[ShardRef], shuffle: bool, seed: int, epoch: int) -> list[ShardRef]:
-    if not shuffle:
-        return list(refs)
-    order = list(refs)
-    random.Random(f"{seed}/{epoch}/shards").shuffle(order)
-    return order
-
-
-def rank_range(total: int, rank: int, world: int, even: str) -> tuple[int, int]:
-    """[start, stop) positions of a rank; stop may exceed ``total`` (wrap-around padding)."""
-    if even == "pad":
-        length = math.ceil(total / world)
-    elif even == "drop":
-        length = total // world
-    else:
-        raise StreamError(f"even={even!r}: expected 'pad' or 'drop'")
-    return rank * length, (rank + 1) * length
-
-
-def worker_range(start: int, stop: int, worker: int, workers: int) -> tuple[int, int]:
-    length = stop - start
-    base, extra = divmod(length, workers)
-    lo = start + worker * base + min(worker, extra)
-    return lo, lo + base + (1 if worker < extra else 0)
-
-
-def reads_for(order: list[ShardRef], start: int, stop: int) -> list[tuple[ShardRef, int, int, bool]]:
-    """(shard, lo, hi, is_pad) in-shard index ranges covering positions [start, stop)."""
-    total = sum(r.count for r in order)
-    if total == 0:
-        return []
-    offsets = np.cumsum([0] + [r.count for r in order])
-    reads = []
-    pos = start
-    while pos < stop:
-        p = pos % total
-        i = int(np.searchsorted(offsets, p, side="right") - 1)
-        lo = p - offsets[i]
-        take = min(order[i].count - lo, stop - pos)
-        reads.append((order[i], int(lo), int(lo + take), pos >= total))
-        pos += take
-    return reads
-
-
-def batches_per_worker(config: StreamConfig, total: int, rank: int, world: int, workers: int):
-    start, stop = rank_range(total, rank, world, config.even)
-    return [math.ceil((hi - lo) / config.batch_size)
-            for lo, hi in (worker_range(start, stop, w, workers) for w in range(workers))]
-
-
-def resume_point(batches_done: int, counts: list[int]) -> tuple[list[int], int]:
-    """Batches each worker delivered after ``batches_done`` round-robin batches, and the worker
-    that delivers the next one (DataLoader order: cycle over workers, skipping exhausted ones)."""
-    done = [0] * len(counts)
-    w, k = 0, 0
-    while k < batches_done and any(d < c for d, c in zip(done, counts, strict=True)):
-        if done[w] < counts[w]:
-            done[w] += 1
-            k += 1
-        w = (w + 1) % len(counts)
-    return done, w
-
-
 def dist_info(rank: int | None, world: int | None) -> tuple[int, int]:
     """Rank and world size from arguments, torch.distributed, or RANK/WORLD_SIZE."""
     if rank is None or world is None:
@@ -255,12 +176,19 @@ def dist_info(rank: int | None, world: int | None) -> tuple[int, int]:
     return rank, world
 
 
+DEFAULT_CACHE_BYTES = 16 << 30  # remote shards cached without a cache_dir of the user's: $VIEWBRIDGE_CACHE/shards
+
+
 class _Opener:
-    """Remote shards: verified on every fetch (or once, on cache fill). Local shards: verified once
-    and trusted while unchanged (``verify="always"`` re-hashes every read)."""
+    """Local shards: verified once (hashed in chunks, never read whole into memory) and trusted while
+    unchanged (``verify="always"`` re-hashes every open). Remote shards: streamed into the shard
+    cache while hashed (``cache_dir``, else ``$VIEWBRIDGE_CACHE/shards`` bounded at 16 GiB), then
+    read from there like local ones."""
 
     def __init__(self, config: StreamConfig):
-        self.cache = ShardCache(config.cache_dir, config.cache_bytes) if config.cache_dir else None
+        folder = config.cache_dir or default_stamp_dir().parent / "shards"
+        limit = config.cache_bytes if config.cache_dir else (config.cache_bytes or DEFAULT_CACHE_BYTES)
+        self.cache = ShardCache(folder, limit)
         self.local = LocalVerifier(always=config.verify == "always")
         self.manifest_url, self.allow_unsafe = config.manifest_url, config.allow_unsafe
 
@@ -269,90 +197,136 @@ class _Opener:
             if not self.allow_unsafe:
                 check_inside(url, self.manifest_url)
             return self.local.open(url, sha256, nbytes)
-        if self.cache:
-            return open(self.cache.get(url, sha256, nbytes), "rb")
-        return io.BytesIO(fetch_verified(url, sha256, nbytes))
+        return open(self.cache.get(url, sha256, nbytes), "rb")
 
 
-def opened_ahead(opener: _Opener, reads: list, stages) -> Iterator[tuple[tuple, dict]]:
-    """(read, {stage: open shard file}) for each read, the next read's shards fetched (and
-    verified) in a thread while this one is decoded: a remote fetch overlaps the decoding."""
-    def open_all(ref: ShardRef) -> dict:
-        return {stage: opener.open(*ref.urls[stage]) for stage in stages}
+class OpenShards:
+    """The shards one worker reads, in the order it first needs them: each opened (fetched and
+    verified), and its tar headers indexed, up to ``ahead`` shards in advance in a thread; the
+    last two used stay open (a shuffle window can straddle a shard boundary)."""
 
-    with ThreadPoolExecutor(1) as fetcher:
-        ahead: deque = deque()
-        for read in reads:
-            ahead.append((read, fetcher.submit(open_all, read[0])))
-            if len(ahead) > 1:
-                done, files = ahead.popleft()
-                yield done, files.result()
-        while ahead:
-            done, files = ahead.popleft()
-            yield done, files.result()
+    def __init__(self, opener: _Opener, wanted: dict[str, set[str]], refs: list[ShardRef], ahead: int = 2):
+        self.opener, self.wanted, self.refs, self.ahead = opener, wanted, refs, max(ahead, 1)
+        self.pool = ThreadPoolExecutor(1)
+        self.pending: dict[str, Future] = {}
+        self.open: dict[str, dict] = {}
+        self.next = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.pool.shutdown(wait=True, cancel_futures=True)
+        loaded = [f.result() for f in self.pending.values() if not f.cancelled() and f.exception() is None]
+        for shard in [*self.open.values(), *loaded]:
+            for f in shard["files"].values():
+                f.close()
+
+    def _load(self, ref: ShardRef) -> dict:
+        files = {stage: self.opener.open(*ref.urls[stage]) for stage in self.wanted}
+        index = {stage: index_samples(files[stage], ref.urls[stage][0], select=exts.__contains__)
+                 for stage, exts in self.wanted.items()}
+        by_key = {stage: dict(entries) for stage, entries in index.items() if stage != "images"}
+        samples = []
+        for key, spans in index["images"]:
+            parts = {stage: keyed.get(key) for stage, keyed in by_key.items()}
+            if key in ref.skip_keys:
+                continue
+            if any(v is None for v in parts.values()):
+                raise StreamError(f"{ref.name}: sample {key} is missing from a stage's shard "
+                                  "but not listed in its missing_keys")
+            samples.append((key, {"images": spans, **parts}))
+        if len(samples) != ref.count:
+            raise StreamError(f"{ref.name}: {len(samples)} complete samples, the manifest lists {ref.count}")
+        return {"files": files, "samples": samples}
+
+    def _get(self, ref: ShardRef) -> dict:
+        if ref.name in self.open:
+            self.open[ref.name] = self.open.pop(ref.name)  # most recently used last
+            return self.open[ref.name]
+        if ref.name not in self.pending:  # needed again after it was closed (a wrap-around, a window)
+            self.pending[ref.name] = self.pool.submit(self._load, ref)
+        while self.next < len(self.refs) and len(self.pending) <= self.ahead:
+            upcoming = self.refs[self.next]
+            if upcoming.name not in self.open and upcoming.name not in self.pending:
+                self.pending[upcoming.name] = self.pool.submit(self._load, upcoming)
+            self.next += 1
+        self.open[ref.name] = self.pending.pop(ref.name).result()
+        while len(self.open) > 2:
+            for f in self.open.pop(next(iter(self.open)))["files"].values():
+                f.close()
+        return self.open[ref.name]
+
+    def sample(self, ref: ShardRef, index: int, is_pad: bool) -> dict:
+        """Sample ``index`` of shard ``ref`` (its members' bytes), as the decoders take it."""
+        shard = self._get(ref)
+        key, spans = shard["samples"][index]
+        members: dict[str, bytes] = {}
+        for stage, stage_spans in spans.items():
+            members.update(read_spans(shard["files"][stage], stage_spans, ref.urls[stage][0]))
+        return {"key": key, "members": members, "is_pad": is_pad}
+
 
 
 class ShardStream(IterableDataset):
-    """The per-rank dataset; each DataLoader worker reads its own contiguous range."""
+    """One rank's share of a split: an IterableDataset of ready batches, usable in any DataLoader.
 
-    def __init__(self, config: StreamConfig, epoch: int, rank: int, world: int, workers: int,
-                 skip_batches: list[int] | None = None, first_worker: int = 0, resolved: tuple | None = None):
+    ``DataLoader(stream, batch_size=None, num_workers=W, pin_memory=..., persistent_workers=...)``
+    yields every sample of the rank exactly once for any ``W`` (batches split by ``get_worker_info``),
+    in the same order (pipeline/stream_order.py). ``start`` is the first global batch (a resume)."""
+
+    def __init__(self, config: StreamConfig, epoch: int = 0, rank: int | None = None, world: int | None = None,
+                 start: int = 0, resolved: tuple | None = None):
         super().__init__()
-        self.config, self.epoch, self.rank, self.world = config, epoch, rank, world
-        self.workers = max(workers, 1)
+        self.config, self.epoch, self.start = config, epoch, start
+        self.rank, self.world = dist_info(rank, world)
         self.manifest, self.refs, self.members = resolved or resolve(config)
-        self.skip_batches = skip_batches or [0] * self.workers
-        self.first_worker = first_worker  # DataLoader worker 0 reads this logical worker's range
 
     @property
     def total(self) -> int:
         return sum(r.count for r in self.refs)
 
-    def _raw(self, worker: int) -> Iterator[dict]:
-        order = epoch_order(self.refs, self.config.shuffle, self.config.seed, self.epoch)
-        start, stop = rank_range(self.total, self.rank, self.world, self.config.even)
-        lo, hi = worker_range(start, stop, worker, self.workers)
-        opener = _Opener(self.config)
-        wanted = {}
+    def order(self) -> EpochOrder:
+        c = self.config
+        self._shards = [self.refs[i] for i in shard_order(len(self.refs), c.shuffle, c.seed, self.epoch)]
+        return EpochOrder([r.count for r in self._shards], c.batch_size, c.shuffle_buffer, c.shuffle, c.seed,
+                          self.epoch)
+
+    def batch_ids(self) -> list[int]:
+        """The global batches this rank delivers, in order."""
+        return batch_ids(self.total, self.config.batch_size, self.start, self.rank, self.world, self.config.even)
+
+    def __len__(self) -> int:
+        return len(self.batch_ids())
+
+    def _wanted(self) -> dict[str, set[str]]:
+        """{stage: member extensions} to read."""
+        wanted: dict[str, set[str]] = {}
         for field_name, ext in self.members.items():
             stage = self.manifest["fields"][ext]["stage"]
             wanted.setdefault(stage, set()).add(ext)
             if f"{field_name}.scale.npy" in self.manifest["fields"]:
                 wanted[stage].add(f"{field_name}.scale.npy")
-        for (ref, a, b, is_pad), files in opened_ahead(opener, reads_for(order, lo, hi), wanted):
-            iters = {stage: iter_samples(files[stage], ref.urls[stage][0], select=exts.__contains__)
-                     for stage, exts in wanted.items()}
-            index = 0
-            primary = iters.pop("images")
-            pending = {stage: next(it, None) for stage, it in iters.items()}
-            for key, sample in primary:
-                complete = True
-                for stage, it in iters.items():
-                    item = pending[stage]
-                    if item is not None and item[0] == key:
-                        sample.update(item[1])
-                        pending[stage] = next(it, None)
-                    else:
-                        complete = False
-                if not complete or key in ref.skip_keys:
-                    if key not in ref.skip_keys:
-                        raise StreamError(f"{ref.name}: sample {key} is missing from a stage's shard "
-                                          "but not listed in its missing_keys")
-                    continue
-                if a <= index < b:
-                    yield {"key": key, "members": sample, "is_pad": is_pad}
-                index += 1
-                if index >= b:
-                    break
+        return wanted
+
+    def _undecoded(self, ids: list[int]) -> Iterator[list[dict]]:
+        """Batches of undecoded samples (members read one sample at a time), the shards they need
+        opened (fetched, verified, indexed) ahead in a thread while the current ones are read."""
+        order = self.order()
+        plans = [order.batch(g) for g in ids]
+        needed = list(dict.fromkeys(shard for plan in plans for shard, _, _ in plan))
+        shards = OpenShards(_Opener(self.config), self._wanted(), [self._shards[i] for i in needed],
+                            ahead=self.config.prefetch_shards)
+        with shards:
+            for plan in plans:
+                yield [shards.sample(self._shards[shard], index, is_pad) for shard, index, is_pad in plan]
 
     def __iter__(self):
         info = get_worker_info()
-        worker = ((info.id if info else 0) + self.first_worker) % self.workers
-        raw = self._raw(worker)
-        if self.config.shuffle:
-            rng = random.Random(f"{self.config.seed}/{self.epoch}/{self.rank}/{worker}")
-            raw = buffer_shuffle(raw, self.config.shuffle_buffer, rng)
-        batches = self._batches(raw, self.skip_batches[worker])
+        ids = self.batch_ids()
+        if info is not None:
+            ids = ids[info.id::info.num_workers]
+        batches = self._undecoded(ids)
         pool = None if info else BufferPool()  # workers hand batches over in fresh shared memory
         if self.config.decode_threads > 1:
             yield from self._decoded_in_threads(batches, pool)
@@ -366,20 +340,6 @@ class ShardStream(IterableDataset):
         images = image_buffers(batch, self.members, pool)
         return images, [(item, self.members, self.config, self.epoch, slots(images, k))
                         for k, item in enumerate(batch)]
-
-    def _batches(self, raw: Iterator[dict], skip: int) -> Iterator[list[dict]]:
-        """Undecoded batches, the first ``skip`` left out (resume)."""
-        batch, skipped = [], 0
-        for item in raw:
-            batch.append(item)
-            if len(batch) == self.config.batch_size:
-                if skipped < skip:
-                    skipped += 1
-                else:
-                    yield batch
-                batch = []
-        if batch and skipped >= skip:
-            yield batch
 
     def _decoded_in_threads(self, batches: Iterator[list[dict]], pool: BufferPool | None,
                             depth: int = 2) -> Iterator[dict]:
@@ -537,72 +497,85 @@ def collate(samples: list[dict], pool: BufferPool | None, images: dict[str, torc
 
 
 class StreamLoader:
-    """Iterable over batches for one rank, with epochs and a resumable state."""
+    """Iterable over batches for one rank, with epochs and a resumable, elastic state: the state
+    counts global batches, so a run resumes on another world size or worker count."""
 
     def __init__(self, config: StreamConfig, epoch: int = 0, num_workers: int = 0,
-                 rank: int | None = None, world_size: int | None = None):
+                 rank: int | None = None, world_size: int | None = None, pin_memory: bool = False,
+                 persistent_workers: bool = False):
         self.config, self.epoch, self.num_workers = config, epoch, num_workers
+        self.loader_options = {"pin_memory": pin_memory, "persistent_workers": persistent_workers and num_workers > 0}
         self.rank, self.world = dist_info(rank, world_size)
-        self.batches_done = 0
-        self._probe = ShardStream(config, epoch, self.rank, self.world, max(num_workers, 1))
+        self.start, self.batches_done = 0, 0
+        self._probe = ShardStream(config, epoch, self.rank, self.world)
 
     @property
     def manifest(self) -> dict:
         return self._probe.manifest
 
-    def _counts(self) -> list[int]:
-        return batches_per_worker(self.config, self._probe.total, self.rank, self.world,
-                                  max(self.num_workers, 1))
+    def dataset(self) -> ShardStream:
+        """The rank's IterableDataset from the current position on."""
+        probe = self._probe  # resolved once: every epoch reuses the manifest and shard list
+        return ShardStream(self.config, self.epoch, self.rank, self.world, self.global_done,
+                           (probe.manifest, probe.refs, probe.members))
+
+    @property
+    def global_done(self) -> int:
+        return self.start + self.batches_done * self.world
 
     def __len__(self) -> int:
-        return sum(self._counts())
+        return len(self.dataset())
 
     def set_epoch(self, epoch: int) -> None:
-        self.epoch, self.batches_done = epoch, 0
+        self.epoch, self.start, self.batches_done = epoch, 0, 0
 
     def state_dict(self) -> dict:
-        return {"epoch": self.epoch, "batches_done": self.batches_done, "seed": self.config.seed,
-                "rank": self.rank, "world_size": self.world, "num_workers": self.num_workers}
+        return {"epoch": self.epoch, "global_batches_done": self.global_done, "seed": self.config.seed,
+                "batch_size": self.config.batch_size, "rank": self.rank, "world_size": self.world,
+                "num_workers": self.num_workers}
 
     def load_state_dict(self, state: dict) -> None:
-        for k in ("seed", "world_size", "num_workers"):
-            mine = {"seed": self.config.seed, "world_size": self.world, "num_workers": self.num_workers}[k]
+        """Resume from a saved state (rank 0's is enough), on any world size and worker count."""
+        if "global_batches_done" not in state:
+            raise StreamError("cannot resume: the stream state predates elastic resumption (no "
+                              "global_batches_done); restart the epoch with set_epoch")
+        for k in ("seed", "batch_size"):
+            mine = {"seed": self.config.seed, "batch_size": self.config.batch_size}[k]
             if state[k] != mine:
                 raise StreamError(f"cannot resume: the saved stream had {k}={state[k]}, this one {mine}")
-        self.epoch, self.batches_done = state["epoch"], state["batches_done"]
+        self.epoch, self.start, self.batches_done = state["epoch"], int(state["global_batches_done"]), 0
 
     def __iter__(self):
-        skip, first = resume_point(self.batches_done, self._counts())
-        probe = self._probe  # resolved once: every epoch reuses the manifest and shard list
-        dataset = ShardStream(self.config, self.epoch, self.rank, self.world, max(self.num_workers, 1), skip, first,
-                              (probe.manifest, probe.refs, probe.members))
-        loader = DataLoader(dataset, batch_size=None, num_workers=self.num_workers)
+        loader = DataLoader(self.dataset(), batch_size=None, num_workers=self.num_workers, **self.loader_options)
         for batch in loader:
             self.batches_done += 1
             yield batch
-        self.batches_done = 0  # a finished pass: the next one replays the epoch (set_epoch to move on)
+        self.set_epoch(self.epoch)  # a finished pass: the next one replays the epoch (set_epoch to move on)
 
 
-def open_stream(dataset: str | Dataset, split: str, *, fields=("pano", "sat", "meta"), batch_size: int = 24,
-                shuffle: bool = True, seed: int = 0, epoch: int = 0, num_workers: int = 0,
-                orientation: str = "known", rank: int | None = None, world_size: int | None = None,
-                even: str = "pad", cache_dir: str | None = None, cache_bytes: int | None = None,
-                shuffle_buffer: int = 256, allow_unsafe: bool = False,
-                decode_threads: int = 1, verify: str = "once", headings: str = "random",
-                dequantize: str = "cpu") -> StreamLoader:
+
+def open_stream(dataset: str | Dataset, split: str, *, epoch: int = 0, num_workers: int = 0,
+                rank: int | None = None, world_size: int | None = None, pin_memory: bool = False,
+                persistent_workers: bool = False, **options) -> StreamLoader:
     """A resumable, distributed-aware stream of batches over one split of a prepared dataset.
 
     ``dataset``: a manifest URL, or a :class:`pipeline.dataset.Dataset` already opened (its manifest
-    is not read again). ``num_workers`` DataLoader processes split the rank's samples;
-    ``decode_threads`` decode a batch in threads inside each process, which avoids copying decoded
-    images between processes (often the faster way to use a few cores). ``headings="frozen"`` gives
-    every sample of an ``unknown`` / ``20`` / ``30`` stream its fixed test heading
-    (:func:`frozen_heading_change`).
+    is not read again). ``options`` are :class:`StreamConfig`'s fields (``fields``, ``batch_size``,
+    ``shuffle``, ``seed``, ``orientation``, ``even``, ``cache_dir``, ...), with its defaults.
+    ``num_workers`` DataLoader processes split the rank's batches; ``decode_threads`` decode a batch
+    in threads inside each process, which avoids copying decoded images between processes (often
+    the faster way to use a few cores). ``headings="frozen"`` gives every sample of an ``unknown`` /
+    ``20`` / ``30`` stream its fixed test heading (:func:`frozen_heading_change`). For a DataLoader of
+    your own, take ``open_stream(...).dataset()`` (a :class:`ShardStream`).
     """
     url, manifest = (dataset.url, dataset.manifest) if isinstance(dataset, Dataset) else (dataset, None)
-    config = StreamConfig(manifest_url=url, split=split, fields=tuple(fields), batch_size=batch_size,
-                          shuffle=shuffle, seed=seed, orientation=str(orientation), even=even,
-                          shuffle_buffer=shuffle_buffer, cache_dir=cache_dir, cache_bytes=cache_bytes,
-                          allow_unsafe=allow_unsafe, decode_threads=decode_threads, verify=verify,
-                          headings=headings, dequantize=dequantize, manifest=manifest)
-    return StreamLoader(config, epoch, num_workers, rank, world_size)
+    known = set(StreamConfig.__dataclass_fields__) - {"manifest_url", "split", "manifest"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise StreamError(f"open_stream: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    if "fields" in options:
+        options["fields"] = tuple(options["fields"])
+    if "orientation" in options:
+        options["orientation"] = str(options["orientation"])
+    config = StreamConfig(manifest_url=url, split=split, manifest=manifest, **options)
+    return StreamLoader(config, epoch, num_workers, rank, world_size, pin_memory, persistent_workers)

@@ -1,6 +1,7 @@
 """Streams: exactly once per epoch across ranks and workers, deterministic, resumable, safe."""
 
 import json
+import math
 from collections import Counter
 
 import numpy as np
@@ -45,8 +46,11 @@ def test_exactly_once_and_equal_batches(dataset, world, workers):
     real = Counter(k for batches in per_rank for b in batches
                    for k, pad in zip(b["key"], b["is_pad"], strict=True) if not pad)
     assert set(real) == expected and set(real.values()) == {1}
-    pads = sum(int(b["is_pad"].sum()) for batches in per_rank for b in batches)
-    assert pads < world and len(real) + pads == world * -(-len(expected) // world)
+    batches = [b for rank in per_rank for b in rank]
+    pad_batches = [b for b in batches if b["is_pad"].all()]
+    assert len(pad_batches) < world  # whole wrap-around batches round the count up to a multiple of world
+    assert sum(int(b["is_pad"].sum()) for b in batches) == sum(len(b["key"]) for b in pad_batches)
+    assert len(batches) == world * math.ceil(math.ceil(len(expected) / 2) / world)
 
 
 def test_worker_and_thread_batches_hold_the_same_pixels_as_in_process_ones(dataset):
@@ -114,12 +118,13 @@ def test_threaded_stream_resumes_and_stops_cleanly(dataset):
     assert head + [b["key"] for b in resumed] == full
 
 
-def test_drop_policy_leaves_out_less_than_world(dataset):
+def test_drop_policy_leaves_out_less_than_world_batches(dataset):
     expected = _split_keys(dataset)
     per_rank = _epoch(dataset, 3, 0, even="drop")
     seen = [k for batches in per_rank for b in batches for k in b["key"]]
     assert len(seen) == len(set(seen)) and set(seen) <= expected
-    assert len(expected) - len(seen) < 3
+    assert len(expected) - len(seen) < 3 * 2  # world whole batches of 2
+    assert all(len(b["key"]) == 2 for batches in per_rank for b in batches)
     assert len({sum(len(b["key"]) for b in batches) for batches in per_rank}) == 1
 
 
@@ -239,3 +244,48 @@ def test_our_tar_reader_yields_what_webdataset_reads(dataset):
         with open(tar, "rb") as f:
             only_json = list(iter_samples(f, str(tar), select={"json"}.__contains__))
         assert only_json == [(k, {"json": m["json"]}) for k, m in ours]
+
+
+@pytest.mark.parametrize("workers", [0, 1, 3])
+def test_a_users_own_dataloader_over_the_public_dataset_yields_each_sample_once(dataset, workers):
+    from torch.utils.data import DataLoader
+
+    from pipeline.stream import ShardStream, StreamConfig
+
+    expected = _split_keys(dataset)
+    config = StreamConfig(str(dataset / "manifest.json"), "same_area/train", fields=("meta",), batch_size=2)
+    stream = ShardStream(config, epoch=1, rank=0, world=1)
+    keys = [k for b in DataLoader(stream, batch_size=None, num_workers=workers, persistent_workers=workers > 0,
+                                  pin_memory=False) for k in b["key"]]
+    assert sorted(keys) == sorted(expected) and len(keys) == len(expected)
+
+
+def test_the_batch_sequence_does_not_depend_on_the_worker_count(dataset):
+    url = str(dataset / "manifest.json")
+    runs = [[b["key"] for b in open_stream(url, "same_area/train", fields=("meta",), batch_size=2, epoch=3,
+                                           num_workers=w, rank=1, world_size=2)] for w in (0, 2, 3)]
+    assert runs[0] == runs[1] == runs[2]
+
+
+def test_two_ranks_stopped_mid_epoch_resume_on_three_and_cover_the_epoch_once(dataset):
+    url = str(dataset / "manifest.json")
+    kw = dict(fields=("meta",), batch_size=2, epoch=1)
+    expected = _split_keys(dataset)
+    seen: list[str] = []
+    states = []
+    for rank in range(2):
+        loader = open_stream(url, "same_area/train", num_workers=2, rank=rank, world_size=2, **kw)
+        for k, b in enumerate(loader):
+            seen += [key for key, pad in zip(b["key"], b["is_pad"], strict=True) if not pad]
+            if k == 1:  # two batches each, then the job stops
+                break
+        states.append(json.loads(json.dumps(loader.state_dict())))
+    assert states[0]["global_batches_done"] == 4
+    resumed = []
+    for rank in range(3):
+        loader = open_stream(url, "same_area/train", num_workers=rank % 2, rank=rank, world_size=3, **kw)
+        loader.load_state_dict(states[0])  # rank 0's state is enough
+        resumed.append(list(loader))
+    assert len({len(r) for r in resumed}) == 1  # DDP: equal batch counts after the change of size
+    seen += [key for r in resumed for b in r for key, pad in zip(b["key"], b["is_pad"], strict=True) if not pad]
+    assert sorted(seen) == sorted(expected) and len(seen) == len(expected)
