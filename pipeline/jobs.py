@@ -8,7 +8,6 @@ shard whose marker matches the config hash and redoes the rest. The manifest is 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 import time
 from collections import Counter, defaultdict
@@ -28,6 +27,7 @@ from pipeline.model_stages import STAGES, model_stage
 from pipeline.model_stages.task import build_model_shard
 from pipeline.output_guard import check_not_foreign, claim_output, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
+from pipeline.remote import file_digest
 from pipeline.sample_builder import BUILDERS, quarantine_from
 from pipeline.shards import read_json_object, write_json_atomic, write_tar
 from pipeline.sources.common import check_complete
@@ -134,17 +134,9 @@ def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str, retry_tra
         return None
     if marker["shard"] is not None:
         tar = out / marker["shard"]
-        if not tar.is_file() or tar.stat().st_size != marker["bytes"] or file_sha256(tar) != marker["sha256"]:
+        if not tar.is_file() or file_digest(tar, marker["bytes"]) != (marker["bytes"], marker["sha256"]):
             return None
     return marker
-
-
-def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
-    sha = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            sha.update(block)
-    return sha.hexdigest()
 
 
 @contextlib.contextmanager

@@ -19,7 +19,7 @@ from urllib.parse import unquote
 
 import fsspec
 
-from pipeline.atomic import write_bytes_atomic
+from pipeline.atomic import atomic_write, write_bytes_atomic
 from viewbridge.errors import UserError
 
 PERMANENT = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)  # retrying cannot help
@@ -196,24 +196,85 @@ def _read_bounded(f, max_bytes: int | None) -> bytes:
     return b"".join(chunks)
 
 
-def _read_http(url: str, max_bytes: int | None, timeout: float) -> bytes:
-    """One GET: 404 / 410 are FileNotFoundError, other error statuses raise HTTPError (with the
-    server's headers, for Retry-After), a body shorter than its Content-Length ShortBodyError."""
+def _open_http(url: str, timeout: float):
+    """One GET's response: 404 / 410 are FileNotFoundError, other error statuses raise HTTPError
+    (with the server's headers, for Retry-After)."""
     request = urllib.request.Request(url, headers={"User-Agent": "viewbridge"})
     try:
-        response = urllib.request.urlopen(request, timeout=timeout)  # noqa: S310 - http(s) only, checked above
+        return urllib.request.urlopen(request, timeout=timeout)  # noqa: S310 - http(s) only, checked above
     except urllib.error.HTTPError as err:
         err.close()
         if err.code in (404, 410):
             raise FileNotFoundError(f"{url}: HTTP {err.code}") from None
         raise
-    with response:
+
+
+def _check_length(response, received: int, max_bytes: int | None) -> None:
+    """ShortBodyError for a body shorter than its Content-Length (unless cut at ``max_bytes``)."""
+    length = response.headers.get("Content-Length")
+    if length is not None and length.isdigit() and received < int(length) and (
+            max_bytes is None or received <= max_bytes):
+        raise ShortBodyError(f"{received} of the {length} bytes its Content-Length announces")
+
+
+def _read_http(url: str, max_bytes: int | None, timeout: float) -> bytes:
+    """One GET's body (see :func:`_open_http`); a body shorter than its Content-Length is ShortBodyError."""
+    with _open_http(url, timeout) as response:
         data = _read_bounded(response, max_bytes)
-        length = response.headers.get("Content-Length")
-    if length is not None and length.isdigit() and len(data) < int(length) and (
-            max_bytes is None or len(data) <= max_bytes):
-        raise ShortBodyError(f"{len(data)} of the {length} bytes its Content-Length announces")
+        _check_length(response, len(data), max_bytes)
     return data
+
+
+def file_digest(path: str | Path, max_bytes: int | None = None) -> tuple[int, str]:
+    """(size, sha256) of a local file read in 4 MiB chunks, at most ``max_bytes`` + 1 bytes."""
+    digest, size = hashlib.sha256(), 0
+    with open(path, "rb") as f:
+        while (max_bytes is None or size <= max_bytes) and (chunk := f.read(1 << 22)):
+            digest.update(chunk)
+            size += len(chunk)
+    return size, digest.hexdigest()
+
+
+def _stream_once(url: str, tmp: Path, nbytes: int, policy: NetworkPolicy) -> tuple[int, str]:
+    """Copy at most ``nbytes`` + 1 bytes of ``url`` into ``tmp``, hashing them on the way."""
+    http = url.startswith(("http://", "https://"))
+    source = _open_http(url, policy.timeout) if http else fsspec.open(url, "rb").open()
+    digest, size = hashlib.sha256(), 0
+    with source, open(tmp, "wb") as out:
+        while size <= nbytes and (chunk := source.read(min(1 << 22, nbytes + 1 - size))):
+            digest.update(chunk)
+            out.write(chunk)
+            size += len(chunk)
+        if http:
+            _check_length(source, size, nbytes)
+    return size, digest.hexdigest()
+
+
+def download_verified(url: str, dest: Path, sha256: str, nbytes: int) -> None:
+    """Stream the shard at ``url`` into ``dest`` (atomically), hashed as it arrives: memory stays a
+    few MiB whatever the shard's size. Transient failures retried; one re-fetch on a checksum mismatch."""
+    check_regular(url)
+    policy = NetworkPolicy.from_env()
+
+    def write(tmp: Path) -> None:
+        size, got = with_retries(lambda: _stream_once(url, tmp, nbytes, policy), url, policy)
+        if (size, got) != (nbytes, sha256):
+            raise ShardChecksumError(_mismatch(url, size, got, nbytes, sha256))
+
+    for attempt in range(2):
+        try:
+            atomic_write(dest, write)
+            return
+        except ShardChecksumError:
+            if attempt == 1 or is_local(url):
+                raise
+
+
+def _mismatch(url: str, size: int, got: str, nbytes: int, sha256: str) -> str:
+    if size > nbytes:
+        return f"{url}: more than the {nbytes} bytes the manifest lists; refused after {size} bytes"
+    return (f"{url}: corrupted shard: {size} bytes with sha256 {got[:16]}..., "
+            f"manifest expects {nbytes} bytes with sha256 {sha256[:16]}...")
 
 
 class NotRegularFileError(UserError):
@@ -271,8 +332,7 @@ class ShardCache:
             os.utime(path)
             _remember(path)
             return path
-        data = fetch_verified(url, sha256, nbytes)
-        write_bytes_atomic(path, data)
+        download_verified(url, path, sha256, nbytes)
         _remember(path)
         self.evict(keep=path)
         return path
@@ -281,13 +341,7 @@ class ShardCache:
     def _intact(path: Path, sha256: str, nbytes: int) -> bool:
         if _VERIFIED.get(str(path)) == _file_signature(path):
             return True
-        if path.stat().st_size != nbytes:
-            return False
-        digest = hashlib.sha256()
-        with open(path, "rb") as f:
-            while chunk := f.read(1 << 22):
-                digest.update(chunk)
-        return digest.hexdigest() == sha256
+        return path.stat().st_size == nbytes and file_digest(path, nbytes) == (nbytes, sha256)
 
     def evict(self, keep: Path) -> None:
         if self.max_bytes is None:
@@ -310,12 +364,7 @@ def fetch_verified(url: str, sha256: str, nbytes: int) -> bytes:
             return data
         if is_local(url):
             break
-    got = hashlib.sha256(data).hexdigest()
-    if len(data) > nbytes:
-        raise ShardChecksumError(f"{url}: more than the {nbytes} bytes the manifest lists; refused after "
-                                 f"{len(data)} bytes")
-    raise ShardChecksumError(f"{url}: corrupted shard: {len(data)} bytes with sha256 {got[:16]}..., "
-                             f"manifest expects {nbytes} bytes with sha256 {sha256[:16]}...")
+    raise ShardChecksumError(_mismatch(url, len(data), hashlib.sha256(data).hexdigest(), nbytes, sha256))
 
 
 def default_stamp_dir() -> Path:
@@ -348,15 +397,18 @@ class LocalVerifier:
         stamp = self._stamp(sha256)
         if not self.always and stamp.is_file() and stamp.read_text() == self._signature(path):
             return open(path, "rb")
-        data = fetch_verified(url, sha256, nbytes)
+        check_regular(url)
+        f = open(path, "rb")  # opened before hashing: the bytes read later are the bytes checked
+        size, got = file_digest(path, nbytes)
+        if (size, got) != (nbytes, sha256) or os.fstat(f.fileno()).st_ino != os.stat(path).st_ino:
+            f.close()
+            raise ShardChecksumError(_mismatch(url, size, got, nbytes, sha256))
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
             write_bytes_atomic(stamp, self._signature(path).encode())
         except OSError:
             pass  # a read-only home: verification simply happens again next time
-        import io
-
-        return io.BytesIO(data)
+        return f
 
 
 def read_parquet(url: str, columns: list[str] | None = None, max_bytes: int | None = None):
