@@ -7,6 +7,8 @@ semi_positives: false   # true: also write the 3 semi-positive tiles of every pa
 val_fraction: 0.2       # share of each protocol's training panoramas held out (seeded hash of the key)
 split_seed: 0
 shard_size: 1000        # samples per shard, at most; shards never mix split groups
+shard_bytes: 536870912  # 512 MiB: each stage's tar parts stay near this (a ViT-L token shard of 1000 samples,
+                        # 14.8 GB, becomes ~29 parts; webdataset's examples use ~1 GB, MosaicML 64 MiB)
 max_error_rate: 0.1     # fail the job (exit 1, no manifest) when quarantined / input exceeds this
 source_sizes:           # what the raw files must measure ([height, width]); others -> bad_size
   pano: [1024, 2048]

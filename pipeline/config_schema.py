@@ -38,6 +38,7 @@ def _between(low: float, high: float, high_open: bool = False):
 
 RULES = {
     "shard_size": _at_least(1),
+    "shard_bytes": _at_least(4096),
     "val_fraction": _between(0, 1, high_open=True),
     "max_error_rate": _between(0, 1),
     "pano.height": _at_least(1), "pano.width": _at_least(1), "pano.jpeg_quality": _between(1, 100),

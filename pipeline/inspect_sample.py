@@ -40,10 +40,10 @@ def read_sample(dataset: Dataset, key: str, shard: str | None = None) -> dict:
         shard = dataset.shards_of([key]).get(key)
         if shard is None:
             raise InspectError(f"{key!r} is not in {dataset.url} (see index.parquet for the keys)")
-    name = shard.rsplit("/", 1)[-1]
+    name = next((e["name"] for e in dataset.manifest["shards"] if e["url"] == shard), None)
     sample: dict = {}
-    for entry in dataset.manifest["shards"]:
-        if entry["url"].rsplit("/", 1)[-1] != name:
+    for entry in dataset.manifest["shards"]:  # every stage's parts of that shard
+        if entry["name"] != name:
             continue
         for k, members in iter_samples(io.BytesIO(dataset.read_shard(entry)), entry["url"]):
             if k == key:

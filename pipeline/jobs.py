@@ -29,7 +29,7 @@ from pipeline.output_guard import check_not_foreign, claim_output, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.remote import file_digest
 from pipeline.sample_builder import BUILDERS, quarantine_from
-from pipeline.shards import read_json_object, write_json_atomic, write_tar
+from pipeline.shards import PartWriter, read_json_object, tar_bytes, write_json_atomic
 from pipeline.sources.common import check_complete
 
 IMAGES = "images"
@@ -79,9 +79,9 @@ def marker_path(out: Path, stage: str, plan: ShardPlan) -> Path:
 def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> dict:
     """The Dask task: one shard of the images stage; returns its commit marker."""
     out_dir = Path(out)
-    members, rows, quarantine = [], [], []
+    rows, quarantine = [], []
     bytes_by_member: Counter = Counter()
-    url = plan.url(IMAGES)
+    writer = PartWriter(out_dir, plan.url(IMAGES), int(config["shard_bytes"]))
     build = BUILDERS[config["dataset"]]
     for sample in plan.samples:
         try:
@@ -93,19 +93,17 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
             detail = f"{sample.pano_path} / {sample.sat_path}: {type(err).__name__}: {err}"
             quarantine.append({**quarantine_from(sample, BadInput("sample_error", detail)).__dict__, "stage": IMAGES})
             continue
-        row["shard"] = url
-        meta = encode_member("json", row)
-        members.append((f"{sample.key}.json", meta))
-        bytes_by_member["json"] += len(meta)
-        for ext, data in sample_members:
-            members.append((f"{sample.key}.{ext}", data))
-            bytes_by_member[ext] += len(data)
+        json_bytes = len(encode_member("json", row)) + len(plan.url(IMAGES)) + 24  # with its "shard" (a part's URL)
+        row["shard"] = writer.place(tar_bytes([json_bytes, *(len(d) for _, d in sample_members)]))
+        members = [(f"{sample.key}.json", encode_member("json", row)),
+                   *((f"{sample.key}.{ext}", data) for ext, data in sample_members)]
+        writer.add(members)
+        for name, data in members:
+            bytes_by_member[name.split(".", 1)[1]] += len(data)
         rows.append(row)
-    size, sha = (write_tar(out_dir / url, members) if members else (0, None))
-    marker = {"shard": url if members else None, "name": plan.name, "group": plan.group,
-              "stage": IMAGES, "nsamples": len(rows), "bytes": size, "sha256": sha,
+    marker = {"name": plan.name, "group": plan.group, "stage": IMAGES, "nsamples": len(rows),
               "config_hash": chash, "rows": rows, "quarantine": quarantine,
-              "bytes_by_member": dict(bytes_by_member)}
+              "bytes_by_member": dict(bytes_by_member), **writer.close()}
     write_json_atomic(marker_path(out_dir, IMAGES, plan), marker)
     return marker
 
@@ -132,11 +130,19 @@ def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str, retry_tra
         return None
     if retry_transient and any(q.get("reason") in TRANSIENT_REASONS for q in marker.get("quarantine", [])):
         return None
-    if marker["shard"] is not None:
-        tar = out / marker["shard"]
-        if not tar.is_file() or file_digest(tar, marker["bytes"]) != (marker["bytes"], marker["sha256"]):
+    for part in marker_parts(marker):
+        tar = out / part["url"]
+        if not tar.is_file() or file_digest(tar, part["bytes"]) != (part["bytes"], part["sha256"]):
             return None
     return marker
+
+
+def marker_parts(marker: dict) -> list[dict]:
+    """The tar parts a commit marker names (markers written before parts name their one shard)."""
+    if "parts" in marker:
+        return marker["parts"]
+    return [] if marker["shard"] is None else [{"url": marker["shard"], "nsamples": marker.get("nsamples", 0),
+                                                 "bytes": marker["bytes"], "sha256": marker["sha256"]}]
 
 
 @contextlib.contextmanager
@@ -193,9 +199,10 @@ def clean_output(out: Path) -> None:
     shards = (out / "shards").resolve()
     for path in sorted((out / "_commits").glob("*/*.json")):
         marker = read_marker(path)
-        if marker is not None and isinstance(marker["shard"], str):
-            tar = (out / marker["shard"]).resolve()
-            if tar.is_relative_to(shards) and tar.suffix == ".tar":
+        parts = marker_parts(marker) if marker is not None else []
+        for url in (part.get("url") for part in parts if isinstance(part, dict)):
+            tar = (out / url).resolve() if isinstance(url, str) else None
+            if tar is not None and tar.is_relative_to(shards) and tar.suffix == ".tar":
                 tar.unlink(missing_ok=True)
         path.unlink()
     for name in ("manifest.json", "index.parquet", "quarantine.parquet"):
@@ -239,7 +246,8 @@ def _submit_model_stage(client, stage: str, plans: list[ShardPlan], images: dict
                         out: Path, facts: dict, workers: int):
     resource = config["models"].get("resource")
     return [client.submit(build_model_shard, p.name, p.group, stage, config, str(out),
-                          {**facts, "images_sha256": images[p.name]["sha256"]}, workers,
+                          {**facts, "images_sha256": images[p.name]["sha256"],
+                           "images_parts": [part["url"] for part in marker_parts(images[p.name])]}, workers,
                           key=f"{stage}-{p.name}", pure=False, retries=3,
                           resources={resource: 1} if resource else None) for p in plans]
 

@@ -92,10 +92,11 @@ def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], 
     stage_markers = {s: ms for s, ms in (stage_markers or {}).items() if ms}  # a stage with no shard says nothing
     entries = []
     for m in markers + [m for ms in stage_markers.values() for m in ms]:
-        if m["shard"]:
-            entry = {"url": m["shard"], "name": m["name"], "nsamples": m["nsamples"], "bytes": m["bytes"],
-                     "sha256": m["sha256"], "group": m["group"], "stage": m["stage"]}
-            if m.get("missing_keys"):
+        for k, part in enumerate(m["parts"]):
+            entry = {**part, "name": m["name"], "group": m["group"], "stage": m["stage"]}
+            if len(m["parts"]) > 1:
+                entry["part"] = k
+            if k == 0 and m.get("missing_keys"):
                 entry["missing_keys"] = m["missing_keys"]
             entries.append(entry)
     groups = sorted({s["group"] for s in entries})

@@ -70,6 +70,52 @@ def write_tar(path: Path, members: Iterable[tuple[str, bytes]]) -> tuple[int, st
     return written["hw"].size, written["hw"].sha.hexdigest()
 
 
+def part_url(base_url: str, part: int) -> str:
+    """Part 0 of a shard keeps the shard's name (``<name>.tar``); part k is ``<name>-p<k:03d>.tar``."""
+    return base_url if part == 0 else f"{base_url.removesuffix('.tar')}-p{part:03d}.tar"
+
+
+class PartWriter:
+    """A shard's samples written as tar parts of at most ``max_bytes`` each (a sample is never split,
+    so a part holds at least one). Each part is written, renamed and hashed as soon as it is full, so
+    a task holds one part's members at a time."""
+
+    def __init__(self, out_dir: Path, base_url: str, max_bytes: int):
+        self.out_dir, self.base_url, self.max_bytes = out_dir, base_url, max_bytes
+        self.parts: list[dict] = []
+        self.members: list[tuple[str, bytes]] = []
+        self.bytes = self.samples = 0
+
+    def place(self, sample_bytes: int) -> str:
+        """The URL of the part the next sample (of about ``sample_bytes`` in the tar) goes into."""
+        if self.samples and self.bytes + sample_bytes > self.max_bytes:
+            self._flush()
+        return part_url(self.base_url, len(self.parts))
+
+    def add(self, members: list[tuple[str, bytes]]) -> None:
+        """One sample's members, into the part :meth:`place` named."""
+        self.members += members
+        self.bytes += tar_bytes([len(d) for _, d in members])
+        self.samples += 1
+
+    def _flush(self) -> None:
+        url = part_url(self.base_url, len(self.parts))
+        size, sha = write_tar(self.out_dir / url, self.members)
+        self.parts.append({"url": url, "nsamples": self.samples, "bytes": size, "sha256": sha})
+        self.members, self.bytes, self.samples = [], 0, 0
+
+    def close(self) -> dict:
+        """The marker fields of the written parts: ``parts``, ``shard`` (part 0's URL, None when no
+        sample was written), ``bytes`` (all parts) and ``sha256`` (part 0's when it is the only one,
+        else the sha256 of the parts' digests joined by commas)."""
+        if self.samples:
+            self._flush()
+        shas = [part["sha256"] for part in self.parts]
+        digest = shas[0] if len(shas) == 1 else (hashlib.sha256(",".join(shas).encode()).hexdigest() if shas else None)
+        return {"parts": self.parts, "shard": self.parts[0]["url"] if self.parts else None,
+                "bytes": sum(part["bytes"] for part in self.parts), "sha256": digest}
+
+
 def write_json_atomic(path: Path, obj) -> None:
     """Write JSON under a temporary name and rename it into place."""
     write_bytes_atomic(path, json.dumps(obj, indent=1, sort_keys=True).encode())

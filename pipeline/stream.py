@@ -91,7 +91,7 @@ def _positive_int(value) -> bool:
 class ShardRef:
     name: str
     count: int  # samples complete in every requested stage
-    urls: dict[str, tuple[str, str, int]]  # stage -> (url, sha256, bytes)
+    urls: dict[str, list[tuple[str, str, int]]]  # stage -> (url, sha256, bytes) of each tar part, in order
     skip_keys: frozenset = field(default_factory=frozenset)
 
 
@@ -144,10 +144,10 @@ def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]
     stages = {manifest["fields"][ext]["stage"] for ext in members.values()}
     groups = ({s["group"] for s in manifest["shards"]} if config.split == "all"
               else set(manifest["splits"][config.split]))
-    by_name: dict[str, dict] = {}
+    by_name: dict[str, dict[str, list[dict]]] = {}
     for entry in manifest["shards"]:
         if entry["group"] in groups:
-            by_name.setdefault(entry["name"], {})[entry["stage"]] = entry
+            by_name.setdefault(entry["name"], {}).setdefault(entry["stage"], []).append(entry)
     refs = []
     for name, entries in by_name.items():
         missing_stage = stages - set(entries)
@@ -155,12 +155,14 @@ def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]
             raise StreamError(f"{config.manifest_url}: shard {name} has no {sorted(missing_stage)} stage")
         urls, skip = {}, set()
         for stage in stages:
-            e = entries[stage]
+            parts = sorted(entries[stage], key=lambda e: e.get("part", 0))
             if not config.allow_unsafe:
-                check_relative_url(e["url"], config.manifest_url)
-            urls[stage] = (shard_url(config.manifest_url, e["url"]), e["sha256"], e["bytes"])
-            skip |= set(e.get("missing_keys", []))
-        refs.append(ShardRef(name, entries["images"]["nsamples"] - len(skip), urls, frozenset(skip)))
+                for e in parts:
+                    check_relative_url(e["url"], config.manifest_url)
+            urls[stage] = [(shard_url(config.manifest_url, e["url"]), e["sha256"], e["bytes"]) for e in parts]
+            skip |= {k for e in parts for k in e.get("missing_keys", [])}
+        count = sum(e["nsamples"] for e in entries["images"]) - len(skip)
+        refs.append(ShardRef(name, count, urls, frozenset(skip)))
     return manifest, refs, members
 
 
@@ -219,23 +221,28 @@ class OpenShards:
         self.pool.shutdown(wait=True, cancel_futures=True)
         loaded = [f.result() for f in self.pending.values() if not f.cancelled() and f.exception() is None]
         for shard in [*self.open.values(), *loaded]:
-            for f in shard["files"].values():
+            for f in shard["files"]:
                 f.close()
 
     def _load(self, ref: ShardRef) -> dict:
-        files = {stage: self.opener.open(*ref.urls[stage]) for stage in self.wanted}
-        index = {stage: index_samples(files[stage], ref.urls[stage][0], select=exts.__contains__)
-                 for stage, exts in self.wanted.items()}
+        """Every part of every wanted stage opened and indexed: samples as (key, {stage: (file, spans)})."""
+        files, index = [], {}
+        for stage, exts in self.wanted.items():
+            index[stage] = []
+            for part in ref.urls[stage]:
+                files.append(self.opener.open(*part))
+                index[stage] += [(key, (files[-1], part[0], spans))
+                                 for key, spans in index_samples(files[-1], part[0], select=exts.__contains__)]
         by_key = {stage: dict(entries) for stage, entries in index.items() if stage != "images"}
         samples = []
-        for key, spans in index["images"]:
+        for key, where in index["images"]:
             parts = {stage: keyed.get(key) for stage, keyed in by_key.items()}
             if key in ref.skip_keys:
                 continue
             if any(v is None for v in parts.values()):
                 raise StreamError(f"{ref.name}: sample {key} is missing from a stage's shard "
                                   "but not listed in its missing_keys")
-            samples.append((key, {"images": spans, **parts}))
+            samples.append((key, {"images": where, **parts}))
         if len(samples) != ref.count:
             raise StreamError(f"{ref.name}: {len(samples)} complete samples, the manifest lists {ref.count}")
         return {"files": files, "samples": samples}
@@ -253,17 +260,17 @@ class OpenShards:
             self.next += 1
         self.open[ref.name] = self.pending.pop(ref.name).result()
         while len(self.open) > 2:
-            for f in self.open.pop(next(iter(self.open)))["files"].values():
+            for f in self.open.pop(next(iter(self.open)))["files"]:
                 f.close()
         return self.open[ref.name]
 
     def sample(self, ref: ShardRef, index: int, is_pad: bool) -> dict:
         """Sample ``index`` of shard ``ref`` (its members' bytes), as the decoders take it."""
         shard = self._get(ref)
-        key, spans = shard["samples"][index]
+        key, where = shard["samples"][index]
         members: dict[str, bytes] = {}
-        for stage, stage_spans in spans.items():
-            members.update(read_spans(shard["files"][stage], stage_spans, ref.urls[stage][0]))
+        for f, url, spans in where.values():
+            members.update(read_spans(f, spans, url))
         return {"key": key, "members": members, "is_pad": is_pad}
 
 

@@ -80,24 +80,30 @@ def _listed(problems: list[str], what: str, items: list[str], limit: int = 5) ->
 
 
 def check_index(index_url: str, index: dict[str, str], allowed_extra: set[str],
-                found: dict[str, dict[str, list[str]]]) -> list[str]:
+                found: dict[str, dict[str, list[str]]], name_of: dict[str, str]) -> list[str]:
     """Every key of the index in each stage exactly once, in the shard the index names; no sample in a
     shard that neither the index nor the quarantine table (a sample dropped by a model stage) accounts
-    for. ``index``: key -> images shard URL; ``found``: stage -> key -> the images shard URL of each
-    shard holding it."""
+    for. ``index``: key -> its images part's URL; ``found``: stage -> key -> the URL of each part holding
+    it; ``name_of``: part URL -> shard name (every stage's parts of a shard share it)."""
     problems: list[str] = []
     for stage, where in sorted(found.items()):
         absent = [f"{index_url}: key {k} is in no {stage} shard" for k in index if k not in where]
         twice = [f"{index_url}: key {k} appears {len(v)} times in the {stage} shards ({', '.join(sorted(set(v)))})"
                  for k, v in where.items() if len(v) > 1]
-        moved = [f"{index_url}: key {k} belongs to shard {index[k]}, found in the {stage} shard of {v[0]}"
-                 for k, v in where.items() if len(v) == 1 and k in index and v[0] != index[k]]
+        moved = [f"{index_url}: key {k} belongs to shard {index[k]}, found in the {stage} shard {v[0]}"
+                 for k, v in where.items()
+                 if len(v) == 1 and k in index and not _same_shard(stage, v[0], index[k], name_of)]
         unknown = [f"shard {v[0]}: sample {k} is not in {index_url}" for k, v in where.items()
                    if k not in index and k not in allowed_extra]
         for what, items in (("missing keys", absent), ("repeated keys", twice), ("keys in other shards", moved),
                             ("unlisted samples", unknown)):
             _listed(problems, what, items)
     return problems
+
+
+def _same_shard(stage: str, found: str, indexed: str, name_of: dict[str, str]) -> bool:
+    """The index names the images part itself; another stage's part must belong to the same shard."""
+    return found == indexed if stage == "images" else name_of.get(found) == name_of.get(indexed, indexed)
 
 
 def _read_table(dataset: Dataset, name: str, columns: list[str], report: VerifyReport):
@@ -128,7 +134,7 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
             report.problems.append(f"{dataset.table_url(name)}: {table.num_rows} rows, manifest counts {expected}")
     per_stage: dict[str, int] = {}
     found: dict[str, dict[str, list[str]]] = {}
-    images_url = {s["name"]: s["url"] for s in manifest["shards"] if s["stage"] == "images"}
+    name_of = {s["url"]: s["name"] for s in manifest["shards"]}
     for shard in tqdm(manifest["shards"], desc="verify", unit="shard", disable=not progress):
         keys, problem = check_shard(dataset, shard, decode)
         report.shards += 1
@@ -136,8 +142,8 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
         report.bytes += shard["bytes"]
         per_stage[shard["stage"]] = per_stage.get(shard["stage"], 0) + shard["nsamples"]
         where = found.setdefault(shard["stage"], {})
-        for key in keys:  # every stage names its shards alike: each is compared as its images shard
-            where.setdefault(key, []).append(images_url.get(shard["name"], shard["url"]))
+        for key in keys:
+            where.setdefault(key, []).append(shard["url"])
         if problem:
             report.problems.append(problem)
     for stage, n in per_stage.items():
@@ -147,5 +153,5 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
     if index is not None:
         keys_of = dict(zip(index["key"].to_pylist(), index["shard"].to_pylist(), strict=True))
         extra = set(quarantine["key"].to_pylist()) if quarantine is not None else set()
-        report.problems.extend(check_index(dataset.table_url("index"), keys_of, extra, found))
+        report.problems.extend(check_index(dataset.table_url("index"), keys_of, extra, found, name_of))
     return report

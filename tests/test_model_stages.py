@@ -218,3 +218,41 @@ def test_a_stage_added_later_keeps_the_first_ones_facts_and_bytes(vigor_world, t
     assert {f["stage"] for f in after["fields"].values()} == set(STAGES)
     report = verify(str(out / "manifest.json"))
     assert report.ok, report.problems
+
+
+def test_a_byte_cap_cuts_every_stage_into_parts_near_it(vigor_world, tiny_models, tmp_path):
+    """``shard_bytes``: each stage's tars stay near the cap (a sample is never split), the parts of a
+    stage together hold its shard, and the stream, verify and inspect read them as one shard."""
+    from pipeline.dataset import open_dataset
+    from pipeline.inspect_sample import read_sample
+    from pipeline.stream import open_stream
+
+    cap = 48_000
+    out = tmp_path / "capped"
+    run_prepare(vigor_world, out, model_config(tiny_models, f"shard_bytes={cap}", "shard_size=8"), stages=STAGES)
+    manifest = json.loads((out / "manifest.json").read_text())
+    by_stage: dict[str, list[dict]] = {}
+    for entry in manifest["shards"]:
+        by_stage.setdefault(entry["stage"], []).append(entry)
+    per_sample = {stage: sum(e["bytes"] for e in es) / sum(e["nsamples"] for e in es) for stage, es in by_stage.items()}
+    for stage, entries in by_stage.items():
+        assert all(e["bytes"] <= cap + 2 * per_sample[stage] + 10240 for e in entries), stage  # one sample past at most
+        for name in {e["name"] for e in entries}:
+            parts = sorted((e for e in entries if e["name"] == name), key=lambda e: e.get("part", 0))
+            assert [e.get("part", 0) for e in parts] == list(range(len(parts)))
+            assert all(e["bytes"] + 2 * per_sample[stage] > cap for e in parts[:-1]), (stage, name)  # cut when full
+    heavy = max(per_sample, key=per_sample.get)
+    assert len(by_stage[heavy]) > len({e["name"] for e in by_stage[heavy]})  # the heaviest stage has parts
+    assert verify(str(out / "manifest.json")).ok
+    keys = [k for b in open_stream(str(out / "manifest.json"), "all", fields=("grd_dino", "height", "meta"),
+                                   batch_size=4) for k in b["key"]]
+    assert sorted(keys) == sorted(r["key"] for r in manifest_rows(out)) and len(set(keys)) == len(keys)
+    last = sorted(keys)[-1]
+    sample = read_sample(open_dataset(str(out / "manifest.json")), last)
+    assert {"grd_dino.npy", "height.npy", "pano.jpg"} <= set(sample)
+
+
+def manifest_rows(out: Path) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    return pq.read_table(out / "index.parquet").to_pylist()
