@@ -46,10 +46,14 @@ def installed(tmp_path_factory) -> Path:
     return venv
 
 
+def clean_env(venv: Path, home: Path) -> dict[str, str]:
+    """A user's environment: the venv on PATH, nothing pointing at the checkout (no PYTHONPATH)."""
+    return {"PATH": f"{venv / 'bin'}:/usr/bin:/bin", "HOME": str(home), "VIEWBRIDGE_CACHE": str(home / "cache")}
+
+
 def run(venv: Path, cwd: Path, *args: str) -> subprocess.CompletedProcess:
     result = subprocess.run([str(venv / "bin" / "pipeline"), *args], cwd=cwd, capture_output=True, text=True,
-                            env={"PATH": f"{venv / 'bin'}:/usr/bin:/bin", "HOME": str(cwd),
-                                 "VIEWBRIDGE_CACHE": str(cwd / "cache")})
+                            env=clean_env(venv, cwd))
     assert result.returncode == 0, f"pipeline {' '.join(args)}:\n{result.stdout}\n{result.stderr}"
     return result
 
@@ -57,7 +61,8 @@ def run(venv: Path, cwd: Path, *args: str) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 def test_wheel_runs_synth_prepare_verify_report_outside_the_checkout(installed, tmp_path):
     where = subprocess.run([str(installed / "bin" / "python"), "-c", "import pipeline; print(pipeline.__file__)"],
-                           cwd=tmp_path, check=True, capture_output=True, text=True).stdout
+                           cwd=tmp_path, check=True, capture_output=True, text=True,
+                           env=clean_env(installed, tmp_path)).stdout
     assert str(installed) in where and str(REPO) not in where  # the wheel's copy, not the checkout
     run(installed, tmp_path, "synth", "--out", "world", "--panoramas", "6", "--pano-size", "512x1024")
     run(installed, tmp_path, "prepare", "--dataset", "vigor", "--root", "world", "--out", "shards",
