@@ -13,7 +13,7 @@ import pytest
 from pipeline.training import run_evaluate, train_config
 from tests.conftest import WIDE
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("learning")]  # one worker builds the wide model
 
 
 def test_wide_config_halves_the_crop_centre_error_on_held_out_panoramas(learning_dataset, wide_model):

@@ -24,6 +24,8 @@ from viewbridge.metrics import cvfm_scores, dense_scores
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
 
+pytestmark = pytest.mark.xdist_group("learning")  # the worker that holds the wide model (conftest.wide_model)
+
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 QUICK = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "quick.yaml")
 SMALL = ("shard_size=16", "pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3",
