@@ -85,6 +85,10 @@ def preflight(source_index, config: dict, stages: tuple[str, ...], workers: int,
         nbytes, what = spec.stored_bytes(config)
         seconds = one_core(spec.time_forward, config) if config[stage].get("weights") else None
         plan["stages"][stage] = {"bytes_per_sample": nbytes, "width": what, "seconds_per_sample": seconds}
+    cap = int(config["shard_bytes"])
+    for s in plan["stages"].values():  # tar parts of at most shard_bytes: a sample is never split
+        per_part = max(1, cap // max(int(s["bytes_per_sample"] or 0), 1))
+        s["parts"] = sum(-(-n // per_part) for n in shard_sizes)
     written = len(samples)
     plan["bytes_total"] = sum(shard_file_bytes(n * (s["bytes_per_sample"] or 0)) for s in plan["stages"].values()
                               for n in shard_sizes)
@@ -114,7 +118,7 @@ def format_plan(plan: dict) -> str:
         secs = f"{s['seconds_per_sample'] * 1e3:.0f} ms" if s["seconds_per_sample"] is not None else "not measured"
         size = f"{s['bytes_per_sample'] / 1e3:.1f} kB" if s["bytes_per_sample"] else "unknown"
         extra = f" (measured on {s['measured_on']} inputs)" if "measured_on" in s else f" ({s['width']})"
-        lines.append(f"  stage {stage}: {size} and {secs} per sample on one core{extra}")
+        lines.append(f"  stage {stage}: {size} and {secs} per sample on one core{extra}; {s['parts']} tar parts")
     unmeasured = [k for k, s in plan["stages"].items() if s["seconds_per_sample"] is None]
     minutes = (f", about {plan['seconds_total'] / 60:.1f} min with {plan['workers']} workers"
                if plan["seconds_total"] else "")
