@@ -190,3 +190,49 @@ def test_pairs_with_off_crop_satellite_cells_leave_the_matching_loss():
 
     assert loss(corrupted, valid) == pytest.approx(loss(s, valid), abs=1e-6)
     assert loss(corrupted, None) > loss(s, None) + 1.0
+
+
+def test_draws_are_without_replacement_and_the_test_time_draw_is_seeded(monkeypatch):
+    """FG2's ``torch.multinomial`` draws without replacement: no match, RANSAC pair or InfoNCE anchor
+    repeats within a draw. The test-time draw (multinomial, FG2's default) repeats exactly for a seed."""
+    from viewbridge.losses import _sample_cells
+    from viewbridge.model.pose import ransac
+
+    torch.manual_seed(0)
+    model = ViewBridge(TINY).eval()
+    grd, sat = torch.randn(2, 6, 12, 8), torch.randn(2, 7, 7, 8)
+    args = (grd, sat, torch.tensor([0.3, 0.3]), torch.tensor([256, 256]))
+
+    def run(seed, **kw):
+        with torch.no_grad():
+            return model(*args, generator=torch.Generator().manual_seed(seed), **kw)
+
+    for kw in ({"sample_matches": True}, {}):
+        out = run(0, **kw)
+        pairs = out["match_grd"] * 81 + out["match_sat"]
+        assert all(len(set(row.tolist())) == TINY.matches for row in pairs), kw  # 64 distinct pairs each
+    a, b, c = run(3), run(3), run(4)
+    assert torch.equal(a["R"], b["R"]) and torch.equal(a["t"], b["t"]) and torch.equal(a["match_sat"], b["match_sat"])
+    assert not torch.equal(a["match_sat"], c["match_sat"])
+    topk = ViewBridge(ModelConfig(**{**TINY.__dict__, "eval_matches": "topk"}))
+    topk.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        ranked = topk(*args)
+    flat = ranked["probs"].reshape(2, -1)
+    assert torch.equal(torch.gather(flat, 1, ranked["match_grd"] * 81 + ranked["match_sat"]),
+                       flat.topk(TINY.matches, dim=1).values)
+    cells = _sample_cells(3, 81, 64, torch.Generator().manual_seed(0), "cpu")
+    assert cells.shape == (3, 64) and all(len(set(row.tolist())) == 64 for row in cells)
+    p = torch.randn(1, 300, 2)
+    seen = []
+    gen = torch.Generator().manual_seed(0)
+    original = torch.multinomial
+
+    def spy(*a, **k):
+        out = original(*a, **k)
+        seen.append(out)
+        return out
+
+    monkeypatch.setattr(torch, "multinomial", spy)
+    ransac(p, p + 1.0, torch.rand(1, 300), iterations=4, sample=50, generator=gen)
+    assert seen and all(len(set(row.tolist())) == row.numel() for row in seen[0])

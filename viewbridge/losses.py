@@ -26,7 +26,10 @@ def cell_index(points_m: torch.Tensor, n: int, extent_m: float) -> tuple[torch.T
 
 
 def _sample_cells(b: int, n2: int, count: int, generator, device) -> torch.Tensor:
-    return torch.randint(0, n2, (b, count), generator=generator, device="cpu").to(device)
+    """(B, min(count, n2)) distinct cells per row, uniformly without replacement (FG2 samples anchors
+    without repeats)."""
+    keys = torch.rand(b, n2, generator=generator, device="cpu")
+    return keys.argsort(dim=1)[:, :min(count, n2)].to(device)
 
 
 def first_occurrences(cells: torch.Tensor) -> torch.Tensor:

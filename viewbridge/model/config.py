@@ -30,6 +30,8 @@ class ModelConfig:
     refiner_channels: int = 4
     refiner_hidden: int = 256
     matches: int = 1024  # correspondences fed to Procrustes
+    eval_matches: str = "multinomial"  # at test time: multinomial (FG2: 1024 drawn without replacement, seeded) | topk
+    match_replacement: bool = False  # training draws (matches, RANSAC sets): FG2's torch.multinomial has none
     ransac_threshold_m: float = 2.5  # RANSAC inlier distance (paper suppl. D: 2.5 m, 1.4 cells of its grid)
     feature_dim: int = 1024  # channels of the cached backbone tokens (ViT-L: 1024)
     known_yaw: str = "solve"  # known orientation: solve (FG2: full Procrustes, yaw error reported) | given
@@ -41,6 +43,8 @@ class ModelConfig:
     def __post_init__(self):
         if self.known_yaw not in ("solve", "given"):
             raise UserError(f"model.known_yaw={self.known_yaw!r}: expected solve or given")
+        if self.eval_matches not in ("multinomial", "topk"):
+            raise UserError(f"model.eval_matches={self.eval_matches!r}: expected multinomial or topk")
         if self.head not in ("mlp", "fg2"):
             raise UserError(f"model.head={self.head!r}: expected mlp or fg2")
         self.head_channels = tuple(int(c) for c in self.head_channels)

@@ -45,10 +45,11 @@ def weighted_translation(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, r: t
 @torch.no_grad()
 def ransac(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, iterations: int = 100, sample: int = 256,
            threshold: float = 2.5, generator: torch.Generator | None = None, refine: int = 10,
-           r_known: torch.Tensor | None = None):
+           r_known: torch.Tensor | None = None, replacement: bool = False):
     """RANSAC over weighted Procrustes hypotheses (paper suppl. D: 100 x 256 pairs, 2.5 m).
 
-    Each hypothesis fits ``sample`` pairs drawn by weight; the score is the summed weight of the
+    Each hypothesis fits ``sample`` pairs drawn by weight (without replacement, as FG2's
+    ``torch.multinomial``, unless ``replacement``); the score is the summed weight of the
     inliers; the best hypothesis is refitted on its inliers until the inlier set stops changing
     (local optimisation, at most ``refine`` rounds). With ``r_known`` only translations are fitted.
     """
@@ -60,7 +61,7 @@ def ransac(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, iterations: int = 
 
     b, k, _ = p.shape
     probs = w.clamp_min(1e-12)
-    idx = torch.multinomial(probs.repeat_interleave(iterations, 0), min(sample, k), replacement=True,
+    idx = torch.multinomial(probs.repeat_interleave(iterations, 0), min(sample, k), replacement=replacement,
                             generator=generator).view(b, iterations, -1)
     gather = lambda x: torch.gather(x[:, None].expand(-1, iterations, -1, *x.shape[2:]), 2,  # noqa: E731
                                     idx.view(b, iterations, -1, *([1] * (x.dim() - 2))).expand(

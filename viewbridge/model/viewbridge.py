@@ -35,9 +35,10 @@ class ViewBridge(nn.Module):
         b, n2, _ = probs.shape
         flat = probs.reshape(b, -1)
         k = min(self.cfg.matches, flat.shape[1])
-        if sample_matches:
-            idx = torch.multinomial(flat.detach() + 1e-12, k, replacement=True, generator=generator)
-        else:
+        if sample_matches or self.cfg.eval_matches == "multinomial":  # FG2, training and test
+            replacement = self.cfg.match_replacement and sample_matches
+            idx = torch.multinomial(flat.detach() + 1e-12, k, replacement=replacement, generator=generator)
+        else:  # the "high-confidence correspondences" reading of the paper
             idx = flat.detach().topk(k, dim=1).indices
         weights = torch.gather(flat, 1, idx)
         gi, si = idx // n2, idx % n2
@@ -46,7 +47,7 @@ class ViewBridge(nn.Module):
         r_known = rotation_matrix(torch.deg2rad(known_yaw.float())) if given else None
         if use_ransac:
             r, t = ransac(p.detach(), q.detach(), weights.detach(), generator=generator, r_known=r_known,
-                          threshold=self.cfg.ransac_threshold_m)
+                          threshold=self.cfg.ransac_threshold_m, replacement=self.cfg.match_replacement)
         elif r_known is not None:
             r, t = weighted_translation(p, q, weights, r_known)
         else:
