@@ -331,3 +331,35 @@ def test_valid_area_measured_in_3d_is_the_horizontal_area_minus_high_points():
     assert (dist_3d[valid_3d] <= 30).all() and (dist_h[valid_h] <= 30).all()
     with pytest.raises(ValueError, match="valid_distance"):
         correspondence_field(*args, distance="slant")
+
+
+def test_split_files_that_shift_one_panorama_differently_are_quarantined(dressd_world, tmp_path):
+    """A panorama whose same-area line and cross-area line give different x_rand / y_rand: which shift
+    is its truth cannot be told, so it is quarantined naming both lines; a different o_rand alone (not
+    applied) is not a conflict; the counts still add up."""
+    from pipeline.sources.dressd import read_dressd
+
+    root = tmp_path / "world"
+    shutil.copytree(dressd_world, root)
+    cross = sorted((root / "split_slice_loc").glob("*/pano_label_balanced.txt"))[0]
+    city = cross.parent.name
+    same = {line.split()[0]: line for line in
+            (cross.parent / "same_area_balanced_train.txt").read_text().splitlines() +
+            (cross.parent / "same_area_balanced_test.txt").read_text().splitlines() if line.strip()}
+    lines = cross.read_text().splitlines()
+    both = [i for i, line in enumerate(lines) if line.split()[0] in same]
+    assert len(both) >= 2
+    moved, rotated = both[0], both[1]
+    name, o, x, y = lines[moved].split()
+    lines[moved] = f"{name} {o} {-float(x) or 0.5} {y}"
+    name2, o2, x2, y2 = lines[rotated].split()
+    lines[rotated] = f"{name2} {-float(o2) or 0.5} {x2} {y2}"
+    cross.write_text("\n".join(lines) + "\n")
+    index = read_dressd(str(root))
+    rows = {q.key: q for q in index.quarantine}
+    key = f"{city}_{name.split(',')[1]}"
+    assert rows[key].reason == "conflicting_labels" and "pano_label_balanced.txt" in rows[key].detail
+    assert "same_area_balanced" in rows[key].detail
+    assert f"{city}_{name2.split(',')[1]}" not in rows
+    assert all(s.key != key for s in index.samples)
+    assert index.inputs == len(index.samples) + len(index.quarantine)

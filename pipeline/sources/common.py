@@ -205,17 +205,20 @@ def refuse_unsafe_key(key: str, where: str, refused: set[str], quarantine: list)
 
 
 def collect_entries(city: str, label_lines, parse, quarantine: list, accept: set[str] | None = None,
-                    accepted: set[str] | None = None) -> tuple[dict, int]:
+                    accepted: set[str] | None = None, must_agree: tuple[str, ...] = ()) -> tuple[dict, int]:
     """A city's panoramas from its label files, and how many inputs they count.
 
     ``label_lines``: ``(role, path, lines)`` in reading order, role ``train`` / ``test`` (same-area)
     or ``all`` (the cross-area list). ``parse(line)`` -> ``(pano file, panoid, payload dict)`` or
     ValueError. Bad lines, unsafe keys and a panorama listed twice become quarantine rows; with
     ``accept``, keys and panorama names outside it are not inputs (matches go into ``accepted``).
+    A panorama whose files disagree on a ``must_agree`` payload field (DReSS-D's shifts) is quarantined
+    as ``conflicting_labels`` naming both lines: which one is true cannot be told.
     Returns ``{panoid: {"pano", "source", "same_area"?, "cross_area"?, **payload}}``.
     """
     entries: dict[str, dict] = {}
     refused: set[str] = set()
+    conflicting: set[str] = set()
     inputs = 0
     for role, path, lines in label_lines:
         seen: set[str] = set()
@@ -246,9 +249,18 @@ def collect_entries(city: str, label_lines, parse, quarantine: list, accept: set
                                                 f"{where}: panorama {pano} is listed again"))
                 continue
             seen.add(panoid)
+            if panoid in conflicting:
+                continue
             if panoid not in entries:
                 inputs += 1
                 entries[panoid] = {"pano": pano, "source": where, **payload}
+            elif differing := [f for f in must_agree if entries[panoid][f] != payload[f]]:
+                first = entries.pop(panoid)
+                conflicting.add(panoid)
+                quarantine.append(QuarantineRow(key, where, "conflicting_labels", (
+                    f"{where}: {', '.join(differing)} {payload[differing[0]]} disagree with {first['source']}: "
+                    f"{first[differing[0]]}")))
+                continue
             if role == "all":
                 entries[panoid]["cross_area"] = True
             else:

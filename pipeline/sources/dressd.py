@@ -46,7 +46,7 @@ def _parse(line: str, city: str):
 
 def _parse_entry(line: str, city: str) -> tuple[str, str, dict]:
     pano, parts, rands = _parse(line, city)
-    return pano, parts[1], {"parts": parts, "rands": rands}
+    return pano, parts[1], {"parts": parts, "rands": rands, "shift": tuple(rands[1:])}  # x_rand, y_rand
 
 
 def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
@@ -81,7 +81,7 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
             label_lines.append(scan.add_labels(role, path, text.splitlines(), text))
         scan.lacks(city, lacking)
         entries, counted = common.collect_entries(city, label_lines, functools.partial(_parse_entry, city=city),
-                                                  quarantine, accept, accepted)
+                                                  quarantine, accept, accepted, must_agree=("shift",))
         inputs += counted
         for panoid, e in entries.items():
             key = f"{city}_{panoid}"
