@@ -5,8 +5,11 @@ commit (``--before REV``, checked out into a temporary worktree and run the same
 
     .venv/bin/python -m bench.remote_stream [--panoramas 48] [--work /tmp/vb-bench-features] [--before REV]
 
-Each measurement runs in a fresh process pinned to one core (0 DataLoader workers): samples/s over the
-whole pass (shard fetches, verification and the first batch included) and the time to the first batch.
+Each measurement runs in a fresh process (0 DataLoader workers, the prefetch thread free to use the second
+core): samples/s over the whole pass (shard fetches, verification and the first batch included) and the
+time to the first batch. "local" is timed after one pass (its shards verified and stamped, as from the
+second epoch on); "local, first read" hashes every shard on the way; "cold" remote passes start with an
+empty cache (a first epoch), "cached" ones are timed after a first pass (the shards in the cache, verified).
 """
 
 from __future__ import annotations
@@ -24,24 +27,29 @@ from bench.feature_bandwidth import FIELDS, prepared, vit_l_shaped
 REPO = Path(__file__).resolve().parents[1]
 PASS = """
 import json, os, sys, time
-os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:1])
 import torch
-torch.set_num_threads(1)
 from pipeline.stream import open_stream
-start = time.perf_counter(); first = None; n = 0
-for b in open_stream(sys.argv[1], "all", fields=tuple(sys.argv[2].split(",")), batch_size=8, shuffle=False,
-                     cache_dir=sys.argv[3]):
-    n += len(b["key"])
-    first = first or time.perf_counter() - start
-print(json.dumps({"samples": n, "seconds": time.perf_counter() - start, "first_batch_s": first}))
+def once():
+    start = time.perf_counter(); first = None; n = 0
+    for b in open_stream(sys.argv[1], "all", fields=tuple(sys.argv[2].split(",")), batch_size=8, shuffle=False,
+                         cache_dir=sys.argv[3] or None):
+        n += len(b["key"])
+        first = first or time.perf_counter() - start
+    return {"samples": n, "seconds": time.perf_counter() - start, "first_batch_s": first}
+if sys.argv[4] == "warm":
+    once()  # local shards verified (stamped) once, as after a first epoch
+print(json.dumps(once()))
 """
 
 
-def one_pass(code: Path, url: str, env: dict) -> dict:
-    """One cold pass (fresh cache folder) in a fresh process running the code at ``code``."""
+def one_pass(code: Path, url: str, env: dict, warm: bool, cache_dir: bool = True) -> dict:
+    """One pass in a fresh process running the code at ``code``, with a fresh cache folder: cold (every
+    shard fetched or hashed on the way) or ``warm`` (timed after a first pass)."""
     with tempfile.TemporaryDirectory() as cache:
-        run = subprocess.run([sys.executable, "-c", PASS, url, ",".join(FIELDS), cache], capture_output=True, text=True,
-                             env={**os.environ, **env, "PYTHONPATH": str(code), "VIEWBRIDGE_CACHE": cache}, check=True)
+        run = subprocess.run([sys.executable, "-c", PASS, url, ",".join(FIELDS), cache if cache_dir else "",
+                              "warm" if warm else "cold"],
+                             capture_output=True, text=True, check=True,
+                             env={**os.environ, **env, "PYTHONPATH": str(code), "VIEWBRIDGE_CACHE": cache})
     return json.loads(run.stdout)
 
 
@@ -77,21 +85,24 @@ def main() -> None:
     rows = []
     try:
         with served(data) as base:
-            sources = {"local": (str(data / "manifest.json"), {}), "HTTP": (f"{base}/manifest.json", {}),
-                       "S3 (moto)": (s3_url, s3_env)}
+            sources = {"local": (str(data / "manifest.json"), {}, True),
+                       "local, first read": (str(data / "manifest.json"), {}, False),
+                       "HTTP, cold": (f"{base}/manifest.json", {}, False), "S3 (moto), cold": (s3_url, s3_env, False),
+                       "HTTP, cached": (f"{base}/manifest.json", {}, True), "S3 (moto), cached": (s3_url, s3_env, True),
+                       "HTTP, 2nd pass, no cache_dir": (f"{base}/manifest.json", {}, True)}
             for code_name, code in codes.items():
-                for source, (url, env) in sources.items():
-                    best = max((one_pass(code, url, env) for _ in range(2)), key=lambda r: r["samples"] / r["seconds"])
-                    rows.append((code_name, source, best))
+                for source, (url, env, warm) in sources.items():
+                    runs = [one_pass(code, url, env, warm, "no cache_dir" not in source) for _ in range(2)]
+                    rows.append((code_name, source, max(runs, key=lambda r: r["samples"] / r["seconds"])))
     finally:
         server.stop()
     mb = sum(v for k, v in json.loads((data / "manifest.json").read_text())["bytes_per_sample"].items() if "dino" in k)
     print(f"{mb / 1e6:.2f} MB of features a sample")
-    print(f"{'code':<22} {'source':<10} {'samples/s':>9} {'of local':>8} {'first batch':>11}")
+    print(f"{'code':<22} {'source':<28} {'samples/s':>9} {'of local':>8} {'first batch':>11}")
     for code_name, source, r in rows:
         local = next(x for c, s, x in rows if c == code_name and s == "local")
         per_s, local_per_s = r["samples"] / r["seconds"], local["samples"] / local["seconds"]
-        print(f"{code_name:<22} {source:<10} {per_s:9.1f} {per_s / local_per_s:8.2f} {r['first_batch_s']:10.2f} s")
+        print(f"{code_name:<22} {source:<28} {per_s:9.1f} {per_s / local_per_s:8.2f} {r['first_batch_s']:10.2f} s")
 
 
 if __name__ == "__main__":

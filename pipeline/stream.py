@@ -204,12 +204,12 @@ class _Opener:
 
 class OpenShards:
     """The shards one worker reads, in the order it first needs them: each opened (fetched and
-    verified), and its tar headers indexed, up to ``ahead`` shards in advance in a thread; the
-    last two used stay open (a shuffle window can straddle a shard boundary)."""
+    verified), and its tar headers indexed, up to ``ahead`` shards in advance, concurrently in
+    ``ahead`` threads; the last two used stay open (a shuffle window can straddle a shard boundary)."""
 
     def __init__(self, opener: _Opener, wanted: dict[str, set[str]], refs: list[ShardRef], ahead: int = 2):
         self.opener, self.wanted, self.refs, self.ahead = opener, wanted, refs, max(ahead, 1)
-        self.pool = ThreadPoolExecutor(1)
+        self.pool = ThreadPoolExecutor(self.ahead)  # the shards ahead are fetched concurrently
         self.pending: dict[str, Future] = {}
         self.open: dict[str, dict] = {}
         self.next = 0
