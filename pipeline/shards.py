@@ -140,6 +140,28 @@ def split_member(name: str) -> tuple[str, str]:
     return key, ext
 
 
+def _selected_members(fileobj, url: str, select) -> Iterator[tuple[tarfile.TarFile, str, str, tarfile.TarInfo]]:
+    """(tar, key, ext, member) of every regular member ``select(ext)`` keeps, in file order, from the
+    headers (bodies are skipped with a seek); a file that is not a tar is a ReadError naming ``url``."""
+    try:
+        tar = tarfile.open(fileobj=fileobj, mode="r:")
+    except tarfile.TarError as err:
+        raise tarfile.ReadError(f"{url or 'tar'}: not a readable tar ({err})") from None
+    with tar:
+        for info in tar:
+            if not info.isreg():
+                continue
+            key, ext = split_member(info.name)
+            if select is None or select(ext):
+                yield tar, key, ext, info
+
+
+def _check_first(ext: str, sample: dict, info: tarfile.TarInfo, url: str) -> None:
+    if ext in sample:
+        raise DuplicateMemberError(f"{url or 'tar'}: member {info.name!r} appears twice (webdataset "
+                                   "refuses such a tar: which copy a reader keeps is undefined)")
+
+
 def iter_samples(fileobj, url: str = "", select=None) -> Iterator[tuple[str, dict[str, bytes]]]:
     """Group a tar's members into (key, {ext: bytes}), in file order, as webdataset groups them.
 
@@ -148,53 +170,28 @@ def iter_samples(fileobj, url: str = "", select=None) -> Iterator[tuple[str, dic
     body from 512-byte blocks and joins them: a third of the stream's time for 10 MB feature
     members; BENCHMARKS.md.) Only regular files are members; ``url`` names the tar in errors.
     """
-    try:
-        tar = tarfile.open(fileobj=fileobj, mode="r:")
-    except tarfile.TarError as err:
-        raise tarfile.ReadError(f"{url or 'tar'}: not a readable tar ({err})") from None
-    with tar:
-        key, sample = None, {}
-        for info in tar:
-            if not info.isreg():
-                continue
-            k, ext = split_member(info.name)
-            if select is not None and not select(ext):
-                continue
-            if k != key:
-                if sample:
-                    yield key, sample
-                key, sample = k, {}
-            if ext in sample:
-                raise DuplicateMemberError(f"{url or 'tar'}: member {info.name!r} appears twice (webdataset "
-                                           "refuses such a tar: which copy a reader keeps is undefined)")
-            sample[ext] = tar.extractfile(info).read()  # ReadError when the member runs past the end
-        if sample:
-            yield key, sample
+    key, sample = None, {}
+    for tar, k, ext, info in _selected_members(fileobj, url, select):
+        if k != key:
+            if sample:
+                yield key, sample
+            key, sample = k, {}
+        _check_first(ext, sample, info, url)
+        sample[ext] = tar.extractfile(info).read()  # ReadError when the member runs past the end
+    if sample:
+        yield key, sample
 
 
 def index_samples(fileobj, url: str = "", select=None) -> list[tuple[str, dict[str, tuple[int, int]]]]:
     """(key, {ext: (offset, size)}) of a seekable tar's samples, in file order, from its headers only
     (bodies are skipped with a seek), so a reader holds one sample at a time (:func:`read_spans`).
     Same grouping and checks as :func:`iter_samples`."""
-    try:
-        tar = tarfile.open(fileobj=fileobj, mode="r:")
-    except tarfile.TarError as err:
-        raise tarfile.ReadError(f"{url or 'tar'}: not a readable tar ({err})") from None
     samples: list[tuple[str, dict[str, tuple[int, int]]]] = []
-    with tar:
-        for info in tar:
-            if not info.isreg():
-                continue
-            k, ext = split_member(info.name)
-            if select is not None and not select(ext):
-                continue
-            if not samples or samples[-1][0] != k:
-                samples.append((k, {}))
-            spans = samples[-1][1]
-            if ext in spans:
-                raise DuplicateMemberError(f"{url or 'tar'}: member {info.name!r} appears twice (webdataset "
-                                           "refuses such a tar: which copy a reader keeps is undefined)")
-            spans[ext] = (info.offset_data, info.size)
+    for _, k, ext, info in _selected_members(fileobj, url, select):
+        if not samples or samples[-1][0] != k:
+            samples.append((k, {}))
+        _check_first(ext, samples[-1][1], info, url)
+        samples[-1][1][ext] = (info.offset_data, info.size)
     return samples
 
 
