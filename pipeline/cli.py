@@ -383,12 +383,17 @@ def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tupl
                    "SimRefiner, no height loss) trained by the same recipe.")
 @click.option("--allow-other-dataset", is_flag=True,
               help="Resume OUT/last.pt although it was trained on another dataset (another manifest sha256).")
-def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant, allow_other_dataset) -> None:
+@click.option("--approximate-roll", is_flag=True,
+              help="With stream.orientation unknown / 20 / 30 on cached tokens: roll the token columns (an "
+                   "approximation; FG2 rolls pixels before DINOv2, which --dinov2 does). Recorded in the checkpoint.")
+def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant, allow_other_dataset,
+              approximate_roll) -> None:
     """Train ViewBridge from streamed shards (DDP under torchrun; exact resume from OUT/last.pt)."""
     from pipeline.training import run_train, train_config
 
     cfg = train_config(config_path, (*VARIANTS[variant], *online_backbone(overrides, dinov2_path)))
-    metrics = run_train(manifest, split, cfg, out, log=click.echo, allow_other_dataset=allow_other_dataset)
+    metrics = run_train(manifest, split, cfg, out, log=click.echo, allow_other_dataset=allow_other_dataset,
+                        approximate_roll=approximate_roll)
     click.echo(f"train: done -> {out}/last.pt, log {out}/train_log.csv, plot {out}/loss.png {metrics}")
 
 

@@ -85,12 +85,17 @@ def model_inputs(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields,
     return OnlineFeatures(loader, cfg["backbone"], "cuda" if torch.cuda.is_available() else "cpu")
 
 
-def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print, allow_other_dataset: bool = False) -> dict:
+def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print, allow_other_dataset: bool = False,
+              approximate_roll: bool = False) -> dict:
+    """Train on a split. Random headings (``stream.orientation`` other than known) roll the panorama's
+    pixels before DINOv2, as FG2 trains, so they need the online backbone; rolling cached token columns
+    is refused unless ``approximate_roll``. The checkpoint records which (``train_config.roll``)."""
     keep_freed_memory()
+    roll = roll_method(cfg["stream"]["orientation"], cfg, approximate_roll)
     dataset = open_dataset(manifest_url)  # read once; every stream below reuses it
     fields = check_inputs(dataset.manifest, split, cfg)
     check_height_supervision(dataset.manifest, cfg)
-    tc = TrainConfig(**cfg["train"], known_orientation=cfg["stream"]["orientation"] == "known")  # before any stream
+    tc = TrainConfig(**cfg["train"], known_orientation=cfg["stream"]["orientation"] == "known", roll=roll)
     loader = model_inputs(dataset, split, cfg, True, fields, distributed=True)
     feature_dim = cfg["model"]["feature_dim"]
     if feature_dim == "auto":
@@ -101,7 +106,8 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print, all
         val_split = split.replace("/train", "/val")
     val = model_inputs(dataset, val_split, cfg, False, fields) if val_split not in (split, "none") else None
     return train(tc, loader, out, val, log=log, dataset={"url": manifest_url, "sha256": dataset.sha256},
-                 allow_other_dataset=allow_other_dataset, run_config={"manifest": manifest_url, "split": split, **cfg})
+                 allow_other_dataset=allow_other_dataset,
+                 run_config={"manifest": manifest_url, "split": split, **cfg})
 
 
 def token_width(dataset: Dataset) -> int:
@@ -114,16 +120,16 @@ def token_width(dataset: Dataset) -> int:
 
 
 def roll_method(orientation: str, cfg: dict, approximate_roll: bool) -> str:
-    """How a rotated evaluation turns the panorama: ``none`` (known), ``pixel`` (DINOv2 runs on the
-    pixel-rolled panorama, as the paper) or ``token-roll`` (cached token columns, an approximation
-    allowed only with ``approximate_roll``)."""
+    """How a rotated run (training or evaluation) turns the panorama: ``none`` (known), ``pixel``
+    (DINOv2 runs on the pixel-rolled panorama, as the paper and FG2) or ``token-roll`` (cached token
+    columns, an approximation allowed only with ``approximate_roll``)."""
     if orientation == "known":
         return "none"
     if cfg["backbone"]["source"] == "online":
         return "pixel"
     if not approximate_roll:
         raise StreamError(f"orientation {orientation}: the paper rolls the panorama's pixels before DINOv2, so this "
-                          "evaluation needs the backbone's weights (--dinov2 DIR). Rolling the cached token "
+                          "run needs the backbone's weights (--dinov2 DIR). Rolling the cached token "
                           "columns instead is an approximation: pass --approximate-roll to accept it (rows "
                           "are then marked token-roll)")
     return "token-roll"

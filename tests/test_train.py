@@ -268,3 +268,37 @@ def test_torchrun_splits_the_global_batch_between_ranks(featured, tmp_path):
     assert ddp == one and len(one) == 3 and min(one.values()) >= 2, (ddp, one)
     _, meta = load_checkpoint(tmp_path / "ddp" / "last.pt")
     assert (meta["epoch"], meta["step"]) == (3, sum(one.values()))
+
+
+def test_random_headings_in_training_roll_pixels_or_are_refused_on_cached_tokens(featured, tiny_models, tmp_path):
+    """FG2 trains on pixel-rolled panoramas: unknown-orientation training on cached tokens is refused in
+    one line naming --approximate-roll; with the online backbone the tokens a step sees are DINOv2 on the
+    pixel-rolled panorama, and the checkpoint records the roll."""
+    from pipeline.models import load_dinov2
+    from pipeline.stages.features import tensor_input, token_map
+    from pipeline.training import model_inputs
+    from viewbridge import geometry
+
+    manifest = str(featured / "manifest.json")
+    unknown = ("stream.orientation=unknown", "train.max_steps=1", "stream.batch_size=4")
+    sets = [a for s in unknown for a in ("--set", s)]
+    run = subprocess.run([str(Path(sys.executable).parent / "pipeline"), "train", "--manifest", manifest,
+                          "--config", TINY, "--out", str(tmp_path / "refused"), *sets],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1 and "--approximate-roll" in run.stderr and len(run.stderr.strip().splitlines()) == 1
+    online = train_config(TINY, (*unknown, "backbone.source=online", f"backbone.weights={tiny_models['dinov2']}",
+                                 "backbone.pano_input=[126,252]", "backbone.sat_input=[126,126]"))
+    batch = next(iter(model_inputs(manifest, "same_area/train", online, True, ("pano", "sat", "meta"))))
+    stored = {k: p for b in open_stream(manifest, "same_area/train", fields=("pano", "meta"), batch_size=4,
+                                          shuffle=False) for k, p in zip(b["key"], b["pano"], strict=True)}
+    dinov2 = load_dinov2(tiny_models["dinov2"], "cpu", "float32")
+    for i, key in enumerate(batch["key"]):
+        pano = stored[key].numpy()
+        shift = geometry.roll_columns_for_yaw(-float(batch["yaw"][i]), pano.shape[1])  # north-aligned -> its yaw
+        rolled = torch.from_numpy(np.roll(pano, shift, axis=1))[None]
+        with torch.no_grad():
+            direct = token_map(dinov2, tensor_input(rolled, (126, 252), "none"))[0]
+        torch.testing.assert_close(batch["grd_dino"][i].float(), direct.float(), rtol=2e-3, atol=2e-3)
+    run_train(manifest, "same_area/train", online, tmp_path / "pixel", log=lambda *_: None)
+    _, meta = load_checkpoint(tmp_path / "pixel" / "last.pt")
+    assert meta["train_config"]["roll"] == "pixel"

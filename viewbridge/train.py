@@ -51,6 +51,7 @@ class TrainConfig:
     max_steps: int | None = None  # stop (and checkpoint) after this many steps in total
     checkpoint_every: int = 0  # steps; 0: at the end of every epoch only
     known_orientation: bool = False  # the heading is given: the pose solver fits translation only
+    roll: str = "none"  # how random headings turn the panorama: none (known) | pixel (before DINOv2) | token-roll
     sat_jitter_m: float = 0.0  # centre the satellite grid up to this far from the crop centre (augmentation)
     model: ModelConfig = field(default_factory=ModelConfig)
 
