@@ -407,7 +407,9 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant
               help="Also evaluate with RANSAC (100 x 256 pairs; inliers within model.ransac_threshold_m).")
 @click.option("--config", "config_path", default=None)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
-@click.option("--out-csv", default=None, help="split,orientation,ransac,solver,roll,n,loc_mean_m,loc_median_m,...")
+@click.option("--out-csv", default=None,
+              help="split,orientation,ransac,solver,roll,n,loc_fg2_mean_m (FG2's |t_hat - t|),loc_fg2_median_m,"
+                   "loc_mean_m (the camera's |c_hat - c|),...")
 @click.option("--out", "out_dir", default=None, help="Folder for per-sample results and a picture.")
 @click.option("--dinov2", "dinov2_path", default=None,
               help="Online backbone: DINOv2 folder run on the streamed images; rotated protocols (unknown, "

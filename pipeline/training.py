@@ -155,8 +155,8 @@ def run_evaluate(source: str | Dataset, split: str, checkpoint: str, orientation
     return summary, records
 
 
-RESULT_COLUMNS = ("split", "orientation", "ransac", "solver", "roll", "n", "loc_mean_m", "loc_median_m",
-                  "ori_mean_deg", "ori_median_deg")
+RESULT_COLUMNS = ("split", "orientation", "ransac", "solver", "roll", "n", "loc_fg2_mean_m", "loc_fg2_median_m",
+                  "loc_mean_m", "loc_median_m", "ori_mean_deg", "ori_median_deg")  # FG2's |t_hat - t|, ours |c_hat - c|
 
 
 def evaluate_protocols(source: str | Dataset, splits: tuple[str, ...], checkpoint: str, orientations: tuple[str, ...],
@@ -186,13 +186,15 @@ def write_results_csv(path: str, rows: list[dict]) -> None:
 def format_results(rows: list[dict]) -> str:
     """The layout of the paper's Tab. 1-2: localization (m) and orientation (deg), mean / median."""
     lines = [f"{'split':<18} {'orient.':<8} {'RANSAC':<6} {'solver':<6} {'roll':<10} {'n':>5} | {'loc mean':>8} "
-             f"{'median':>7} | {'ori mean':>8} {'median':>7} | {'centre':>6}"]
+             f"{'median':>7} | {'camera':>6} {'median':>6} | {'ori mean':>8} {'median':>7} | {'centre':>6}"]
     for r in rows:
         given = r["solver"] == "given"
         ori = ("       -", "      -") if given else (f"{r['ori_mean_deg']:8.2f}", f"{r['ori_median_deg']:7.2f}")
         lines.append(f"{r['split']:<18} {r['orientation']:<8} {'yes' if r['ransac'] else 'no':<6} {r['solver']:<6} "
-                     f"{r['roll']:<10} {r['n']:>5} | {r['loc_mean_m']:8.2f} {r['loc_median_m']:7.2f} | "
-                     f"{ori[0]} {ori[1]} | {r['centre_mean_m']:6.2f}")
+                     f"{r['roll']:<10} {r['n']:>5} | {r['loc_fg2_mean_m']:8.2f} {r['loc_fg2_median_m']:7.2f} | "
+                     f"{r['loc_mean_m']:6.2f} {r['loc_median_m']:6.2f} | {ori[0]} {ori[1]} | {r['centre_mean_m']:6.2f}")
+    lines.append("loc: FG2's error |t_hat - t| (the paper's tables come from FG2's code); camera: ours, |c_hat - c|; "
+                 "equal when the heading is given")
     lines.append("centre: mean error of predicting the crop centre (a reference, not a method)")
     lines.append("solver given: the true heading was given (translation only); roll token-roll: cached token "
                  "columns rolled, an approximation of the paper's pixel roll; rotated headings are frozen per key")

@@ -111,3 +111,22 @@ def test_ransac_threshold_of_more_than_a_cell_keeps_sub_cell_precision():
         errors[threshold] = float((t_hat[0] - t_true).norm())
     assert errors[1.4 * spacing] < 0.3, errors
     assert errors[2.5] > 1.0, errors
+
+
+def test_fg2_and_camera_errors_by_hand_with_a_rotated_pose():
+    """Ours |c_hat - c| against FG2's |t_hat - t|, for q = R p + t and c = -R^T t. True: heading 0,
+    camera (3, 4) m, so t = (-3, -4). Predicted: the right camera at heading 90 deg, then the right
+    heading with the camera 1 m east."""
+    from viewbridge.evaluate import localization_errors
+
+    def pose(cam, yaw):
+        r, t = geometry.pose_from_camera(np.array([cam], float), np.array([yaw], float))
+        return torch.tensor(r, dtype=torch.float32), torch.tensor(t, dtype=torch.float32)
+
+    r, t = pose((3.0, 4.0), 0.0)
+    assert torch.allclose(t, torch.tensor([[-3.0, -4.0]]))
+    ours, fg2 = localization_errors(*pose((3.0, 4.0), 90.0), r, t)
+    assert float(ours) == pytest.approx(0.0, abs=1e-5)
+    assert float(fg2) == pytest.approx(5 * 2 ** 0.5, abs=1e-4)  # |(I - R_90) c| = |c| * sqrt(2)
+    ours, fg2 = localization_errors(*pose((4.0, 4.0), 0.0), r, t)
+    assert float(ours) == pytest.approx(1.0, abs=1e-5) and float(fg2) == pytest.approx(1.0, abs=1e-5)

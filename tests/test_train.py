@@ -170,8 +170,11 @@ def test_cli_train_then_evaluate(featured, tmp_path):
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
     rows = list(csv.DictReader(open(out_csv)))
-    assert len(rows) == 8 and list(rows[0]) == ["split", "orientation", "ransac", "solver", "roll", "n", "loc_mean_m",
-                                                "loc_median_m", "ori_mean_deg", "ori_median_deg"]
+    assert len(rows) == 8 and list(rows[0]) == ["split", "orientation", "ransac", "solver", "roll", "n",
+                                                "loc_fg2_mean_m", "loc_fg2_median_m", "loc_mean_m", "loc_median_m",
+                                                "ori_mean_deg", "ori_median_deg"]
+    given = [r for r in rows if r["solver"] == "given"]  # the heading given: FG2's error is ours
+    assert given and all(abs(float(r["loc_fg2_mean_m"]) - float(r["loc_mean_m"])) < 1e-4 for r in given)
     assert {(r["orientation"], r["solver"], r["roll"]) for r in rows} == {("known", "given", "none"),
                                                                          ("unknown", "solve", "token-roll")}
     assert "loc mean" in run.stdout and "token-roll" in run.stdout
