@@ -1,9 +1,13 @@
-"""`pipeline audit-labels`: VIGOR's label deltas against the coordinates in the file names.
+"""`pipeline audit-labels`: labels against the coordinates in the file names.
 
-Every delta (the positive and the three semi-positives of each line) is derived again from the
+VIGOR: every delta (the positive and the three semi-positives of each line) is derived again from the
 panorama's and the tile's lat/lon (Web Mercator, zoom 20, the 640-px tile: `geometry.mercator_delta`)
 and compared with the split file. Only label files are read: a partial download (or labels alone)
 is enough, from a local path or any fsspec URL.
+
+DReSS-D: Slice-Loc takes the tile centre as the camera; we place it from the name's coordinates in the
+tile's corner box (`tl_pos.txt`). Each pair's camera is compared with its tile's centre, so a name that
+disagrees with its tile by more than a pixel is reported (the tile's size is read from its header).
 """
 
 from __future__ import annotations
@@ -35,11 +39,12 @@ class Audit:
         out = []
         for (city, split_file, kind), rows in sorted(groups.items()):
             px = np.array([r["diff_px"] for r in rows])
-            gsd = geometry.VIGOR_GSD[city]
+            metres = np.array([r["diff_m"] for r in rows])
             out.append({"city": city, "split_file": split_file, "kind": kind, "count": len(rows),
                         "median_px": float(np.median(px)), "p99_px": float(np.percentile(px, 99)),
-                        "max_px": float(px.max()), "max_m": float(px.max() * gsd),
-                        "median_m": float(np.median(px) * gsd), "above_2px": int((px > 2).sum())})
+                        "max_px": float(px.max()), "max_m": float(metres.max()),
+                        "median_m": float(np.median(metres)), "above_2px": int((px > 2).sum()),
+                        "above_1px": int((px > 1).sum())})
         return out
 
 
@@ -82,13 +87,43 @@ def audit_labels(root: str, labels: str = "auto") -> Audit:
     return audit
 
 
+DRESSD_CHECK = "camera vs tile centre"
+
+
+def audit_dressd(root: str) -> Audit:
+    """Every DReSS-D pair's camera, placed from the name's coordinates in its tile's corner box,
+    against the tile's centre (Slice-Loc's camera); an unreadable box or tile is a malformed entry."""
+    from pipeline.members import MemberError, image_shape
+    from pipeline.records import BadInput
+    from pipeline.sample_builder import read_bytes, read_corner_box
+    from pipeline.sources.dressd import SPLIT_DIR, read_dressd
+
+    index = read_dressd(root)
+    audit = Audit([], folder=f"{root.rstrip('/')}/{SPLIT_DIR}")
+    for sample in sorted(index.samples, key=lambda s: s.key):
+        try:
+            box = read_corner_box(sample.extra["tl_pos"])
+            h, w, _ = image_shape("jpg", read_bytes(sample.sat_path))
+        except (BadInput, MemberError) as err:
+            audit.malformed.append(f"{sample.extra['tl_pos']}: {err}")
+            continue
+        x, y = geometry.lonlat_to_box_pixel(sample.lon, sample.lat, *box, w, h)
+        gsd = float(np.mean(geometry.box_gsd(*box, w, h)))
+        diff = float(np.hypot(float(x) - w / 2, float(y) - h / 2))
+        audit.rows.append({"city": sample.city, "split_file": DRESSD_CHECK, "line": 0, "key": sample.key,
+                           "tile_index": 0, "tile": sample.sat_path, "cam_x": float(x), "cam_y": float(y),
+                           "centre_x": w / 2, "centre_y": h / 2, "diff_px": diff, "diff_m": diff * gsd})
+    return audit
+
+
 def format_table(audit: Audit) -> str:
     lines = [f"labels: {audit.folder}",
              f"{'city':<13} {'split file':<44} {'kind':<13} {'count':>6} | {'median':>7} {'p99':>7} {'max px':>7} "
-             f"{'max m':>6} | {'> 2 px':>6}"]
+             f"{'max m':>6} | {'> 1 px':>6} {'> 2 px':>6}"]
     for s in audit.summary():
         lines.append(f"{s['city']:<13} {s['split_file']:<44} {s['kind']:<13} {s['count']:>6} | {s['median_px']:7.2f} "
-                     f"{s['p99_px']:7.2f} {s['max_px']:7.2f} {s['max_m']:6.2f} | {s['above_2px']:>6}")
+                     f"{s['p99_px']:7.2f} {s['max_px']:7.2f} {s['max_m']:6.2f} | {s['above_1px']:>6} "
+                     f"{s['above_2px']:>6}")
     lines.append(f"malformed lines: {len(audit.malformed)}")
     lines.extend(f"  {m}" for m in audit.malformed[:20])
     return "\n".join(lines)

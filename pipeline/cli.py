@@ -192,17 +192,21 @@ def report(manifest: str, out: str, audit_dir: str | None, thumbnails: int) -> N
 
 
 @main.command("audit-labels")
-@click.option("--root", required=True, help="VIGOR root (local path or fsspec URL); label files alone are enough.")
-@click.option("--labels", default="auto", show_default=True, help="auto | corrected | original | <folder>")
+@click.option("--root", required=True, help="Dataset root (local path or fsspec URL); for VIGOR label files "
+              "alone are enough.")
+@click.option("--dataset", type=click.Choice(["vigor", "dressd"]), default="vigor", show_default=True,
+              help="vigor: label deltas against the names; dressd: each pair's camera (from its name) against "
+                   "its tile's centre (Slice-Loc's camera).")
+@click.option("--labels", default="auto", show_default=True, help="VIGOR: auto | corrected | original | <folder>")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for audit.parquet, "
               "summary.csv and a histogram per city.")
-def audit_labels_cmd(root: str, labels: str, out: str) -> None:
-    """Re-derive every VIGOR label delta from the file names' coordinates and compare with the splits."""
+def audit_labels_cmd(root: str, dataset: str, labels: str, out: str) -> None:
+    """Re-derive labels from the file names' coordinates and compare: VIGOR's deltas, DReSS-D's cameras."""
     from pathlib import Path
 
-    from pipeline.audit_labels import audit_labels, format_table, write_outputs
+    from pipeline.audit_labels import audit_dressd, audit_labels, format_table, write_outputs
 
-    audit = audit_labels(root, labels)
+    audit = audit_labels(root, labels) if dataset == "vigor" else audit_dressd(root)
     click.echo(format_table(audit))
     for path in write_outputs(audit, Path(out)):
         click.echo(f"wrote {path}")

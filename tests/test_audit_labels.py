@@ -52,3 +52,25 @@ def test_planted_errors_are_reported_exactly(vigor_world, tmp_path):
     assert "semi-positive" in run.stdout and "positive" in run.stdout
     for city in ("Chicago", "Seattle", "NewYork", "SanFrancisco"):
         assert cv2.imread(str(out / f"{city}_histogram.png")) is not None
+
+
+def test_dressd_cameras_against_their_tile_centres(dressd_world, tmp_path):
+    """Synthetic DReSS-D tiles are centred on their cameras (as Slice-Loc assumes): every pair within a
+    pixel. A tile box moved 40 px east is reported with that distance, through the CLI."""
+    from pipeline.audit_labels import audit_dressd
+
+    clean = audit_dressd(str(dressd_world))
+    assert clean.rows and not clean.malformed and max(r["diff_px"] for r in clean.rows) < 1.0
+    root = tmp_path / "world"
+    shutil.copytree(dressd_world, root)
+    moved = clean.rows[0]
+    tl = root / Path(moved["tile"]).parent.relative_to(dressd_world) / "tl_pos.txt"  # in the copy
+    (tl_lon, tl_lat), (br_lon, br_lat) = [map(float, line.split()) for line in tl.read_text().splitlines()]
+    shift = 40 / 1280 * (br_lon - tl_lon)  # the box 40 px east: the camera lands 40 px west of the centre
+    tl.write_text(f"{tl_lon + shift!r} {tl_lat!r}\n{br_lon + shift!r} {br_lat!r}\n")
+    run = subprocess.run([str(Path(sys.executable).parent / "pipeline"), "audit-labels", "--dataset", "dressd",
+                          "--root", str(root), "--out", str(tmp_path / "audit")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rows = {r["key"]: r for r in pq.read_table(tmp_path / "audit" / "audit.parquet").to_pylist()}
+    assert rows[moved["key"]]["diff_px"] == pytest.approx(40.0, abs=0.5)
+    assert sum(r["diff_px"] > 1 for r in rows.values()) == 1 and "camera vs tile centre" in run.stdout
