@@ -363,7 +363,7 @@ def predict_matches_cmd(manifest, checkpoint, out_path, n_matches, policy, ransa
 
 
 VARIANTS = {"viewbridge": (),  # the paper's model: Surface Model (accumulated), SimRefiner, height loss
-            "fg2": ("model.surface=max", "model.refiner=false", "train.use_height_loss=false")}
+            "fg2": ("model.surface=fg2", "model.dustbin=scalar", "model.refiner=false", "train.use_height_loss=false")}
 
 
 def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tuple[str, ...]:
@@ -383,8 +383,9 @@ def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tupl
               help="Online backbone: compute DINOv2 tokens from the streamed images with this local folder "
                    "(default: the dataset's cached tokens).")
 @click.option("--variant", type=click.Choice(["viewbridge", "fg2"]), default="viewbridge", show_default=True,
-              help="fg2: the baseline of the paper's tables, FG2's model (max-confidence height layer, no "
-                   "SimRefiner, no height loss) trained by the same recipe.")
+              help="fg2: the baseline of the paper's tables, FG2's model (height layers fused by their softmax "
+                   "weights, the argmax layer as the height; one dustbin score; no SimRefiner, no height loss) "
+                   "trained by the same recipe.")
 @click.option("--allow-other-dataset", is_flag=True,
               help="Resume OUT/last.pt although it was trained on another dataset (another manifest sha256).")
 @click.option("--approximate-roll", is_flag=True,

@@ -108,7 +108,7 @@ def test_panorama_sampling_wraps_around_the_seam():
     assert float(sample_points(value, torch.tensor([[[[1.0 + 1 / 16, 0.5]]]]), wrap_x=True)) == 0.0
 
 
-@pytest.mark.parametrize("mode", ["accumulated", "weighted", "max"])
+@pytest.mark.parametrize("mode", ["accumulated", "weighted", "max", "fg2"])
 def test_surface_model_modes(mode):
     z = torch.linspace(-10, 10, 11)
     model = SurfaceModel(4, mode, z)
@@ -236,3 +236,31 @@ def test_draws_are_without_replacement_and_the_test_time_draw_is_seeded(monkeypa
     monkeypatch.setattr(torch, "multinomial", spy)
     ransac(p, p + 1.0, torch.rand(1, 300), iterations=4, sample=50, generator=gen)
     assert seen and all(len(set(row.tolist())) == row.numel() for row in seen[0])
+
+
+def test_fg2_layer_fusion_and_scalar_dustbin_by_hand():
+    """FG2's cross_attention: softmax weights over the height layers fuse the features and the argmax
+    layer is the height. FG2's dustbin: one score for every bin entry and the corner."""
+    from viewbridge.model.simrefiner import SimRefiner
+
+    z = torch.tensor([-1.0, 0.0, 2.0])
+    model = SurfaceModel(2, "fg2", z)
+    with torch.no_grad():
+        model.score.weight.copy_(torch.tensor([[1.0, 0.0]]))
+        model.score.bias.zero_()
+    feats = torch.tensor([[[[0.0, 1.0], [1.0, 2.0], [3.0, -1.0]]]])  # scores 0, 1, 3 (first channel)
+    fused, height = model(feats)
+    w = np.exp([0.0, 1.0, 3.0]) / np.exp([0.0, 1.0, 3.0]).sum()
+    np.testing.assert_allclose(fused[0, 0].detach().numpy(), w @ np.array([[0.0, 1.0], [1.0, 2.0], [3.0, -1.0]]),
+                               rtol=1e-5)
+    assert float(height[0, 0]) == 2.0  # the argmax layer's height, not the weighted mean
+    cfg = ModelConfig(**{**TINY.__dict__, "bev_n": 2, "refiner": False, "dustbin": "scalar"})
+    refiner = SimRefiner(cfg)
+    assert [n for n, _ in refiner.named_parameters()] == ["bin_score"]
+    with torch.no_grad():
+        refiner.bin_score.fill_(0.5)
+    s = torch.tensor([[[1.0, 0.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]])
+    full = np.full((5, 5), 0.5)
+    full[:4, :4] = s[0].numpy()
+    expected = (np.exp(full) / np.exp(full).sum(1, keepdims=True)) * (np.exp(full) / np.exp(full).sum(0, keepdims=True))
+    np.testing.assert_allclose(refiner(s)[0].detach().numpy(), expected[:4, :4], rtol=1e-5)

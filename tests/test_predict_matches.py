@@ -54,7 +54,7 @@ def runs(learning_dataset, wide_model, tmp_path_factory) -> dict[str, Path]:
     manifest = str(learning_dataset / "manifest.json")
     out = {"trained": wide_model}
     for name, config, extra in (("untrained", WIDE, ("train.max_steps=1", "train.lr=0")),
-                                ("fg2", QUICK, ("train.max_steps=20", "model.surface=max"))):
+                                ("fg2", QUICK, ("train.max_steps=20", "model.surface=fg2", "model.dustbin=scalar"))):
         folder = tmp_path_factory.mktemp(name)
         run_train(manifest, "same_area/train", train_config(config, extra), folder, log=lambda *_: None)
         out[name] = folder / "last.pt"
@@ -148,7 +148,7 @@ def test_fg2_variant_switches_off_the_surface_model_and_the_refiner(featured_cvf
                          capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     cfg = load_checkpoint(tmp_path / "last.pt")[1]["model_config"]
-    assert (cfg["surface"], cfg["refiner"]) == ("max", False)
+    assert (cfg["surface"], cfg["dustbin"], cfg["refiner"]) == ("fg2", "scalar", False)
 
 
 def _true_depth(world: Path) -> dict[str, np.ndarray]:

@@ -55,13 +55,14 @@ class SurfaceModel(nn.Module):
     accumulated: a per-voxel confidence distribution along the height axis is accumulated bottom
     to top; layers are integrated until the cumulative value passes a learnable threshold (the
     surface); features are fused weighted by confidence up to the surface. weighted: a soft sum
-    over all layers. max: the maximum-confidence layer (FG2's "Base: Max").
+    over all layers. max: the maximum-confidence layer only (a hard selection). fg2: FG2's
+    ``cross_attention``: features fused by their softmax weights, the argmax layer as the height.
     """
 
     def __init__(self, d_model: int, mode: str, heights: torch.Tensor, temperature: float = 0.05):
         super().__init__()
-        if mode not in ("accumulated", "weighted", "max"):
-            raise UserError(f"surface mode {mode!r}: expected accumulated, weighted or max")
+        if mode not in ("accumulated", "weighted", "max", "fg2"):
+            raise UserError(f"surface mode {mode!r}: expected accumulated, weighted, max or fg2")
         self.mode, self.temperature = mode, temperature
         self.score = nn.Linear(d_model, 1)
         if mode == "accumulated":  # only this mode has a threshold (DDP refuses unused parameters)
@@ -73,6 +74,8 @@ class SurfaceModel(nn.Module):
         p = self.score(per_height).squeeze(-1).softmax(-1)  # confidence distribution, bottom first
         if self.mode == "weighted":
             return (p[..., None] * per_height).sum(-2), (p * self.z).sum(-1)
+        if self.mode == "fg2":
+            return (p[..., None] * per_height).sum(-2), self.z[p.argmax(-1)]
         if self.mode == "max":
             hard = F.one_hot(p.argmax(-1), p.shape[-1]).to(p.dtype)
             w = hard + p - p.detach()  # straight-through

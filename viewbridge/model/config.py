@@ -22,7 +22,8 @@ class ModelConfig:
     points: int = 4  # deformable sampling points per reference
     desc_dim: int = 128
     tau: float = 0.1
-    surface: str = "accumulated"  # accumulated | weighted | max
+    surface: str = "accumulated"  # accumulated | weighted | max | fg2 (softmax fusion, argmax height)
+    dustbin: str = "vector"  # vector: a score per BEV cell and direction | scalar: FG2's one dustbin score
     refiner: bool = True
     refiner_local: bool = True
     refiner_global: bool = True
@@ -43,6 +44,8 @@ class ModelConfig:
     def __post_init__(self):
         if self.known_yaw not in ("solve", "given"):
             raise UserError(f"model.known_yaw={self.known_yaw!r}: expected solve or given")
+        if self.dustbin not in ("vector", "scalar"):
+            raise UserError(f"model.dustbin={self.dustbin!r}: expected vector or scalar")
         if self.eval_matches not in ("multinomial", "topk"):
             raise UserError(f"model.eval_matches={self.eval_matches!r}: expected multinomial or topk")
         if self.head not in ("mlp", "fg2"):

@@ -27,9 +27,18 @@ class SimRefiner(nn.Module):
             nn.init.zeros_(self.global_mlp[-1].bias)
         if cfg.refiner and cfg.refiner_gate:  # one confidence per query row
             self.gate = nn.Sequential(nn.Linear(n2, 64), nn.ReLU(), nn.Linear(64, 1))
-        self.bin_row = nn.Parameter(torch.ones(n2))
-        self.bin_col = nn.Parameter(torch.ones(n2))
-        self.bin_corner = nn.Parameter(torch.tensor(1.0))
+        if cfg.dustbin == "scalar":  # FG2: one learned score for every dustbin entry and the corner
+            self.bin_score = nn.Parameter(torch.tensor(1.0))
+        else:  # one score per BEV cell and direction, and the corner
+            self.bin_row = nn.Parameter(torch.ones(n2))
+            self.bin_col = nn.Parameter(torch.ones(n2))
+            self.bin_corner = nn.Parameter(torch.tensor(1.0))
+
+    def bins(self, n2: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(row dustbin (n2,), column dustbin (n2,), corner ()) scores."""
+        if self.cfg.dustbin == "scalar":
+            return self.bin_score.expand(n2), self.bin_score.expand(n2), self.bin_score
+        return self.bin_row, self.bin_col, self.bin_corner
 
     def refine(self, s: torch.Tensor) -> torch.Tensor:
         if not self.cfg.refiner:
@@ -47,7 +56,8 @@ class SimRefiner(nn.Module):
         """Raw similarity (B, N^2, N^2) -> matching probabilities (B, N^2, N^2)."""
         s = self.refine(s)
         b, n2, _ = s.shape
-        col = self.bin_col.view(1, n2, 1).expand(b, -1, -1)
-        row = torch.cat([self.bin_row, self.bin_corner.view(1)]).view(1, 1, n2 + 1).expand(b, -1, -1)
+        bin_row, bin_col, corner = self.bins(n2)
+        col = bin_col.view(1, n2, 1).expand(b, -1, -1)
+        row = torch.cat([bin_row, corner.view(1)]).view(1, 1, n2 + 1).expand(b, -1, -1)
         full = torch.cat([torch.cat([s, col], 2), row], 1)
         return (full.softmax(2) * full.softmax(1))[:, :n2, :n2]
