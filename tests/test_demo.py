@@ -5,10 +5,12 @@ import sys
 from pathlib import Path
 
 import cv2
+import pytest
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 
 
+@pytest.mark.slow
 def test_demo_end_to_end(tmp_path):
     run = subprocess.run([PIPELINE, "demo", "--out", str(tmp_path), "--panoramas", "16"], capture_output=True,
                          text=True, timeout=900)

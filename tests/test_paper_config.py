@@ -1,6 +1,7 @@
 """The paper configuration (configs/train/vigor.yaml) is FG2's model: widths follow the backbone."""
 
 import numpy as np
+import pytest
 import torch
 
 from pipeline.training import train_config
@@ -11,6 +12,7 @@ from viewbridge.model.viewbridge import ViewBridge
 from viewbridge.train import TrainConfig, train_step
 
 
+@pytest.mark.slow
 def test_paper_config_has_fg2_widths_and_trains_one_step_on_cpu():
     torch.manual_seed(0)
     cfg = train_config(None, ())

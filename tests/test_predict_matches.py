@@ -65,6 +65,7 @@ def _keys(featured_cvfm: Path) -> list[str]:
     return sorted(pq.read_table(featured_cvfm / "index.parquet", columns=["key"])["key"].to_pylist())
 
 
+@pytest.mark.slow
 def test_vigor_trained_model_matches_better_than_untrained_on_cvfm(featured_cvfm, runs):
     """Every CVFM pair is held out: the models never saw DReSS-D."""
     manifest = str(featured_cvfm / "manifest.json")
@@ -94,6 +95,7 @@ def test_vigor_trained_model_matches_better_than_untrained_on_cvfm(featured_cvfm
     assert scores["trained"].pct_15px > 3 * max(scores["untrained"].pct_15px, 0.3), scores
 
 
+@pytest.mark.slow
 def test_cli_predicts_evaluates_both_methods_and_draws(featured_cvfm, runs, tmp_path):
     manifest = str(featured_cvfm / "manifest.json")
     for name in ("trained", "fg2"):
@@ -195,6 +197,7 @@ def test_dense_maps_from_true_depth_and_true_pose_land_within_5px(world, tmp_pat
     assert score.pct_15px == pytest.approx(100 * score.valid, abs=1.0)  # precision: every valid prediction is correct
 
 
+@pytest.mark.slow
 def test_dense_cli_with_ground_depth_writes_a_field_per_pair(featured_cvfm, world, runs, tmp_path):
     depth = {k: (7.0 / d).astype(np.float32) for k, d in _true_depth(world).items()}
     np.savez(tmp_path / "ground_depth.npz", **depth)
@@ -220,6 +223,7 @@ def test_dense_cli_with_ground_depth_writes_a_field_per_pair(featured_cvfm, worl
     assert row["n_matches"] == "-1" and float(row["recall_15px"]) >= 0 and int(row["predictions"]) > 0
 
 
+@pytest.mark.slow
 def test_bad_prediction_inputs_fail_before_any_work(featured_cvfm, world, runs, tiny_models, tmp_path):
     manifest = str(featured_cvfm / "manifest.json")
     with pytest.raises(PredictionError, match="no CVFM pair Nowhere_x"):
@@ -266,6 +270,7 @@ def test_a_lifted_ground_cell_projects_onto_its_own_ray():
     np.testing.assert_allclose(np.stack([east, north], 1), points[:, :2], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_dense_cli_runs_depth_anything_on_the_stored_panoramas(featured_cvfm, runs, tiny_models, tmp_path):
     manifest = str(featured_cvfm / "manifest.json")
     key = _keys(featured_cvfm)[0]
