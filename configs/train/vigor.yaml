@@ -15,7 +15,8 @@ model:
   head_channels: [512, 256, 128]
   head_layers: 3
   tau: 0.1
-  surface: accumulated     # accumulated | weighted | max (supplementary "detailed ablation")
+  surface: accumulated     # accumulated | weighted | max (supplementary "detailed ablation") | fg2 (FG2's fusion)
+  dustbin: vector          # vector: a score per BEV cell and direction | scalar: FG2's one score
   refiner: true
   refiner_local: true
   refiner_global: true
@@ -23,6 +24,8 @@ model:
   refiner_channels: 4
   refiner_hidden: 256
   matches: 1024
+  eval_matches: multinomial  # at test: FG2's seeded multinomial draw of `matches` | topk (the largest entries)
+  match_replacement: false   # FG2 draws matches, RANSAC sets and anchors without replacement
   ransac_threshold_m: 2.5  # RANSAC inlier distance at test (suppl. D)
   feature_dim: auto        # channels of the cached DINOv2 tokens, read from the data
   known_yaw: solve         # known orientation: solve (FG2 and the paper's FG2+: full Procrustes, yaw error
