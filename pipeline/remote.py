@@ -9,9 +9,11 @@ import os
 import posixpath
 import random
 import stat
+import threading
 import time
 import urllib.error
 import urllib.request
+from collections import Counter
 from dataclasses import dataclass
 from email.utils import parsedate_to_datetime
 from pathlib import Path
@@ -313,15 +315,38 @@ def _remember(path: Path) -> None:
 
 
 class ShardCache:
-    """Content-addressed local copies of verified shards, evicted oldest-first past a size bound."""
+    """Content-addressed local copies of verified shards, evicted oldest-first past a size bound.
+
+    Several threads may fetch at once (the stream opens shards ahead): a copy handed out by :meth:`open`
+    is pinned until its file is open, so another fetch's eviction never removes it first; a file that
+    another process evicted meanwhile is skipped."""
 
     def __init__(self, folder: str | Path, max_bytes: int | None = None):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.max_bytes = max_bytes
+        self._lock = threading.Lock()
+        self._pinned: Counter = Counter()
 
     def path(self, sha256: str) -> Path:
         return self.folder / f"{sha256}.tar"
+
+    def open(self, url: str, sha256: str, nbytes: int):
+        """The verified copy of the shard at ``url``, opened for reading (fetched when absent)."""
+        path = self.path(sha256)
+        with self._lock:
+            self._pinned[path] += 1
+        try:
+            try:
+                return open(self.get(url, sha256, nbytes), "rb")
+            except FileNotFoundError:  # another process evicted it between the fetch and the open
+                return open(self.get(url, sha256, nbytes), "rb")
+        finally:
+            with self._lock:
+                self._pinned[path] -= 1
+                if not self._pinned[path]:
+                    del self._pinned[path]
+            self.evict()
 
     def get(self, url: str, sha256: str, nbytes: int) -> Path:
         """The cached copy of the shard at ``url``, fetched and verified when absent. A copy is
@@ -343,16 +368,26 @@ class ShardCache:
             return True
         return path.stat().st_size == nbytes and file_digest(path, nbytes) == (nbytes, sha256)
 
-    def evict(self, keep: Path) -> None:
+    def evict(self, keep: Path | None = None) -> None:
+        """Remove the oldest copies until the folder is within ``max_bytes``; never ``keep`` or a
+        pinned copy."""
         if self.max_bytes is None:
             return
-        files = sorted(self.folder.glob("*.tar"), key=lambda p: p.stat().st_mtime)
-        total = sum(p.stat().st_size for p in files)
-        for p in files:
+        with self._lock:
+            pinned = set(self._pinned)
+        files = []
+        for p in self.folder.glob("*.tar"):
+            try:
+                st = p.stat()
+            except FileNotFoundError:  # evicted by another process or thread meanwhile
+                continue
+            files.append((st.st_mtime, st.st_size, p))
+        total = sum(size for _, size, _ in files)
+        for _, size, p in sorted(files):
             if total <= self.max_bytes:
                 break
-            if p != keep:
-                total -= p.stat().st_size
+            if p != keep and p not in pinned:
+                total -= size
                 p.unlink(missing_ok=True)
 
 

@@ -199,7 +199,7 @@ class _Opener:
             if not self.allow_unsafe:
                 check_inside(url, self.manifest_url)
             return self.local.open(url, sha256, nbytes)
-        return open(self.cache.get(url, sha256, nbytes), "rb")
+        return self.cache.open(url, sha256, nbytes)
 
 
 class OpenShards:
