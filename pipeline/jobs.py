@@ -33,6 +33,7 @@ from pipeline.shards import PartWriter, read_json_object, tar_bytes, write_json_
 from pipeline.sources.common import check_complete
 
 IMAGES = "images"
+JSON_ALLOWANCE = 2048  # bytes a sample's json member is counted at when choosing its tar part
 
 
 @dataclass
@@ -93,8 +94,8 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
             detail = f"{sample.pano_path} / {sample.sat_path}: {type(err).__name__}: {err}"
             quarantine.append({**quarantine_from(sample, BadInput("sample_error", detail)).__dict__, "stage": IMAGES})
             continue
-        json_bytes = len(encode_member("json", row)) + len(plan.url(IMAGES)) + 24  # with its "shard" (a part's URL)
-        row["shard"] = writer.place(tar_bytes([json_bytes, *(len(d) for _, d in sample_members)]))
+        # the json (not yet encoded: it names the part) is counted at a fixed allowance
+        row["shard"] = writer.place(tar_bytes([JSON_ALLOWANCE, *(len(d) for _, d in sample_members)]))
         members = [(f"{sample.key}.json", encode_member("json", row)),
                    *((f"{sample.key}.{ext}", data) for ext, data in sample_members)]
         writer.add(members)
