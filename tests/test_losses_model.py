@@ -8,12 +8,12 @@ from viewbridge import geometry
 from viewbridge.losses import cell_index, height_loss, matching_loss, vce_loss
 from viewbridge.matches import pixel_pairs, top_matches
 from viewbridge.model.bev import SurfaceModel, voxel_references
-from viewbridge.model.config import ModelConfig
+from viewbridge.model.config import PRE_FG2_ENCODER, ModelConfig
 from viewbridge.model.deformable import sample_points
 from viewbridge.model.viewbridge import ViewBridge, predicted_camera
 
-TINY = ModelConfig(bev_n=9, layers=1, d_model=16, heads=2, points=2, desc_dim=16, refiner_channels=2,
-                   refiner_hidden=16, matches=64, feature_dim=8)
+TINY = ModelConfig(**PRE_FG2_ENCODER, ffn_dim=0, bev_n=9, layers=1, d_model=16, heads=2, points=2, desc_dim=16,
+                   refiner_channels=2, refiner_hidden=16, matches=64, feature_dim=8)
 
 
 def _pose(yaw, cam):

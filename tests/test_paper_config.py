@@ -28,7 +28,11 @@ def test_paper_config_has_fg2_widths_and_trains_one_step_on_cpu():
         assert len(head.attention) == 3 and head.final.conv2.out_channels == 128
     assert model.ground.head.blocks[0].conv1.in_channels == model.satellite.proj.blocks[0].conv1.in_channels == 1024
     params = sum(p.numel() for p in model.parameters())
-    assert 60e6 < params < 90e6, params  # 71.9 M (BENCHMARKS.md)
+    assert 60e6 < params < 70e6, params  # 63.2 M (FG2's CVM, counted the same way: about 62 M + SimRefiner)
+    layer = model.ground.layers[0]  # FG2's encoder: raw tokens, no query position, ReLU, shared height offsets
+    assert isinstance(model.ground.input, torch.nn.Identity) and model.ground.pos is None
+    assert isinstance(layer.ffn[1], torch.nn.ReLU) and layer.cross_attn.learned_refs == 1
+    assert layer.cross_attn.dropout.p == 0.1 and 0 <= float(model.ground.queries.detach().min()) < 0.01
     r, t = geometry.pose_from_camera(np.array([[3.0, -2.0]]), np.array([30.0]))
     batch = {"grd_dino": torch.randn(1, 6, 12, 1024).half(), "sat_dino": torch.randn(1, 5, 5, 1024).half(),
              "gsd": torch.full((1,), 0.12), "sat_size": torch.full((1,), 630.0), "yaw": torch.full((1,), 30.0),

@@ -21,7 +21,7 @@ from tests.conftest import WIDE, run_source, synth_world
 from viewbridge import dense_matching, geometry, matches
 from viewbridge.checkpoint import load_checkpoint, save_checkpoint
 from viewbridge.metrics import cvfm_scores, dense_scores
-from viewbridge.model.config import ModelConfig
+from viewbridge.model.config import PRE_FG2_ENCODER, ModelConfig
 from viewbridge.model.viewbridge import ViewBridge
 
 pytestmark = pytest.mark.xdist_group("learning")  # the worker that holds the wide model (conftest.wide_model)
@@ -228,7 +228,8 @@ def test_bad_prediction_inputs_fail_before_any_work(featured_cvfm, world, runs, 
     manifest = str(featured_cvfm / "manifest.json")
     with pytest.raises(PredictionError, match="no CVFM pair Nowhere_x"):
         predict(manifest, str(runs["trained"]), PredictOptions(keys=("Nowhere_x",)), progress=False)
-    narrow = ViewBridge(ModelConfig(bev_n=9, layers=1, d_model=16, heads=2, points=2, desc_dim=16, feature_dim=12,
+    narrow = ViewBridge(ModelConfig(**PRE_FG2_ENCODER, ffn_dim=0, bev_n=9, layers=1, d_model=16, heads=2, points=2,
+                                    desc_dim=16, feature_dim=12,
                                     refiner_channels=2, refiner_hidden=32, matches=64))
     from dataclasses import asdict
     save_checkpoint(tmp_path / "narrow.pt", {"model": narrow.state_dict()}, {"model_config": asdict(narrow.cfg)})

@@ -147,7 +147,7 @@ def load_model(path: str | Path, device: str = "cpu") -> tuple[ViewBridge, Model
     """A trained model from a checkpoint, with the config it was trained with."""
     tensors, meta = load_checkpoint(path, device)
     try:
-        cfg = ModelConfig(**meta["model_config"])
+        cfg = ModelConfig.from_checkpoint(meta["model_config"])
         model = ViewBridge(cfg).to(device)
         model.load_state_dict(tensors["model"])
     except (KeyError, TypeError, RuntimeError) as err:

@@ -5,6 +5,14 @@ model:
   layers: 2
   d_model: 32
   ffn_dim: 0               # twice d_model
+  # The CPU recipes' encoder (tests/test_learning.py's figures were measured with it): narrow queries need
+  # the tokens projected to their width, and at this scale these settings learned in the steps we have.
+  activation: gelu
+  token_input: projected
+  query_pos: learned
+  query_init: normal
+  height_offsets: per_height
+  attn_dropout: 0.0
   head: mlp                # small MLP heads: the paper config's FG2 heads are 11 M parameters
   heads: 2
   points: 2

@@ -8,6 +8,12 @@ model:
   layers: 6
   d_model: auto            # FG2: the BEV queries keep the DINOv2 width (1024 for ViT-L/14)
   ffn_dim: auto            # FG2: FFN hidden = d_model (1024); 0 = twice d_model
+  activation: relu         # the encoder FFN's (FG2's mmcv FFN) | gelu
+  token_input: raw         # raw: DINOv2 tokens are the attention values (FG2; d_model = feature width) | projected
+  query_pos: none          # FG2's BEV queries carry no positional embedding | learned
+  query_init: uniform      # FG2's torch.rand queries | normal (std 0.02)
+  height_offsets: shared   # one set of sampling offsets and weights at every height (FG2) | per_height
+  attn_dropout: 0.1        # on each attention output (mmcv MultiScaleDeformableAttention's default)
   heads: 8
   points: 4
   desc_dim: 128

@@ -90,23 +90,32 @@ class SurfaceModel(nn.Module):
         return fused, (surface * self.z).sum(-1)
 
 
+ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU}
+
+
 class GroundLayer(nn.Module):
+    """Self-attention over the BEV queries, cross-attention into the panorama at every height fused by
+    the Surface Model, an FFN; each followed by a residual and a LayerNorm (FG2's layer order)."""
+
     def __init__(self, cfg: ModelConfig, heights: torch.Tensor):
         super().__init__()
         d = cfg.d_model
-        self.self_attn = DeformableAttention(d, cfg.heads, 1, cfg.points, wrap_x=False)
-        self.cross_attn = DeformableAttention(d, cfg.heads, cfg.heights, cfg.points, wrap_x=True)
+        shared, drop = cfg.height_offsets == "shared", cfg.attn_dropout
+        self.self_attn = DeformableAttention(d, cfg.heads, 1, cfg.points, wrap_x=False, dropout=drop)
+        self.cross_attn = DeformableAttention(d, cfg.heads, cfg.heights, cfg.points, wrap_x=True,
+                                              shared_refs=shared, dropout=drop)
         self.surface = SurfaceModel(d, cfg.surface, heights)
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         hidden = cfg.ffn_dim or 2 * d
-        self.ffn = nn.Sequential(nn.Linear(d, hidden), nn.GELU(), nn.Linear(hidden, d))
+        self.ffn = nn.Sequential(nn.Linear(d, hidden), ACTIVATIONS[cfg.activation](), nn.Linear(hidden, d))
         self.n = cfg.bev_n
 
     def forward(self, q, pos, bev_ref, voxel_ref, pano):
         b = q.shape[0]
-        bev_map = (q + pos).view(b, self.n, self.n, -1)
-        q = self.norm1(q + self.self_attn(q + pos, bev_ref, bev_map)[:, :, 0])
-        fused, height = self.surface(self.cross_attn(q + pos, voxel_ref, pano))
+        q_pos = q if pos is None else q + pos
+        q = self.norm1(q + self.self_attn(q_pos, bev_ref, q_pos.view(b, self.n, self.n, -1))[:, :, 0])
+        q_pos = q if pos is None else q + pos
+        fused, height = self.surface(self.cross_attn(q_pos, voxel_ref, pano))
         q = self.norm2(q + fused)
         return self.norm3(q + self.ffn(q)), height
 
@@ -121,10 +130,12 @@ class GroundBEV(nn.Module):
         axis = (torch.arange(cfg.bev_n, dtype=torch.float32) + 0.5) / cfg.bev_n
         yy, xx = torch.meshgrid(axis, axis, indexing="ij")
         self.register_buffer("bev_ref", torch.stack([xx, yy], -1).view(-1, 1, 2))
-        self.queries = nn.Parameter(torch.randn(cfg.bev_n**2, cfg.d_model) * 0.02)
-        self.pos = nn.Parameter(torch.randn(cfg.bev_n**2, cfg.d_model) * 0.02)
-        # tokens enter at unit scale: otherwise the learned queries swamp the panorama's content
-        self.input = nn.Sequential(nn.LayerNorm(cfg.feature_dim), nn.Linear(cfg.feature_dim, cfg.d_model))
+        shape = (cfg.bev_n**2, cfg.d_model)
+        self.queries = nn.Parameter(torch.rand(shape) if cfg.query_init == "uniform" else torch.randn(shape) * 0.02)
+        self.pos = nn.Parameter(torch.randn(shape) * 0.02) if cfg.query_pos == "learned" else None
+        # projected: tokens enter at unit scale, or small learned queries would swamp the panorama's content
+        self.input = (nn.Identity() if cfg.token_input == "raw" else
+                      nn.Sequential(nn.LayerNorm(cfg.feature_dim), nn.Linear(cfg.feature_dim, cfg.d_model)))
         self.layers = nn.ModuleList(GroundLayer(cfg, heights) for _ in range(cfg.layers))
         self.head = descriptor_head(cfg, cfg.d_model, nn.Sequential(
             nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(), nn.Linear(cfg.d_model, cfg.desc_dim)))

@@ -27,18 +27,24 @@ def sample_points(value: torch.Tensor, loc: torch.Tensor, wrap_x: bool) -> torch
 class DeformableAttention(nn.Module):
     """Each query attends to ``points`` learned offsets around each of its ``refs`` reference points.
 
-    Returns one output per reference point (B, Q, R, d), so callers can fuse them (heights).
+    Returns one output per reference point (B, Q, R, d), so callers can fuse them (heights). With
+    ``shared_refs`` one set of offsets and weights serves every reference point, as FG2 calls one
+    attention module once per height; otherwise each reference point learns its own. ``dropout``
+    acts on each output, as in mmcv's ``MultiScaleDeformableAttention``.
     """
 
-    def __init__(self, d_model: int, heads: int, refs: int, points: int, wrap_x: bool):
+    def __init__(self, d_model: int, heads: int, refs: int, points: int, wrap_x: bool,
+                 shared_refs: bool = False, dropout: float = 0.0):
         super().__init__()
         if d_model % heads:
             raise UserError(f"d_model {d_model} is not divisible by heads {heads}")
         self.h, self.r, self.k, self.wrap_x = heads, refs, points, wrap_x
-        self.offsets = nn.Linear(d_model, heads * refs * points * 2)
-        self.weights = nn.Linear(d_model, heads * refs * points)
+        self.learned_refs = 1 if shared_refs else refs
+        self.offsets = nn.Linear(d_model, heads * self.learned_refs * points * 2)
+        self.weights = nn.Linear(d_model, heads * self.learned_refs * points)
         self.value = nn.Linear(d_model, d_model)
         self.out = nn.Linear(d_model, d_model)
+        self.dropout = nn.Dropout(dropout) if dropout else nn.Identity()
         nn.init.zeros_(self.offsets.weight)
         nn.init.uniform_(self.offsets.bias, -0.02, 0.02)
 
@@ -50,12 +56,13 @@ class DeformableAttention(nn.Module):
         value = value.reshape(b * self.h, d // self.h, h, w)  # projected once for every reference
         if ref.dim() == 3:
             ref = ref.expand(b, -1, -1, -1)
-        off = self.offsets(query).view(b, q, self.h, self.r, self.k, 2)
+        off = self.offsets(query).view(b, q, self.h, self.learned_refs, self.k, 2)
         loc = ref[:, :, None, :, None, :] + off  # (B, Q, heads, R, K, 2)
         loc = loc.permute(0, 2, 1, 3, 4, 5).reshape(b * self.h, q, self.r * self.k, 2)
-        attn = self.weights(query).view(b, q, self.h, self.r, self.k).softmax(-1)
+        attn = self.weights(query).view(b, q, self.h, self.learned_refs, self.k).softmax(-1)
+        attn = attn.expand(-1, -1, -1, self.r, -1)
         attn = attn.permute(0, 2, 1, 3, 4).reshape(b * self.h, 1, q, self.r * self.k)
         sampled = sample_points(value, loc, self.wrap_x) * attn  # (B*heads, C, Q, R*K)
         sampled = sampled.view(b * self.h, d // self.h, q, self.r, self.k).sum(-1)
         out = sampled.view(b, self.h, d // self.h, q, self.r).permute(0, 3, 4, 1, 2).reshape(b, q, self.r, d)
-        return self.out(out)
+        return self.dropout(self.out(out))
