@@ -20,6 +20,10 @@ pano:
 sat:
   size: 630             # output pixels (45 x 45 tokens of 14 px)
   gsd: 0.12             # metres per output pixel: 75.6 m, the largest VIGOR tile (San Francisco)
+  fit: gsd              # gsd: every crop at sat.gsd about its tile's centre | tile: FG2's whole tile resized to
+                        # sat.size (per-city metres per pixel; configs/vigor-fg2.yaml)
+  fill: pad             # beyond the tile: pad (black, as every peer) | mosaic (VIGOR: the neighbouring tiles of
+                        # the city, placed by the centres in their names; docs/fidelity.md)
   codec: png            # png (lossless) | jpg
   jpeg_quality: 95
   png_level: 3

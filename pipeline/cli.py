@@ -31,8 +31,11 @@ def main() -> None:
 @click.option("--pano-size", default=None, metavar="HxW",
               help="VIGOR: panorama size [default: 1024x2048, VIGOR's]; prepare such a world with "
                    "--set source_sizes.pano=[H,W].")
+@click.option("--neighbour-tiles", is_flag=True,
+              help="VIGOR: also write every grid tile next to a labelled one, as VIGOR's satellite folder "
+                   "covers its area (for prepare --set sat.fill=mosaic).")
 def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_fraction: float | None,
-          pano_size: str | None) -> None:
+          pano_size: str | None, neighbour_tiles: bool) -> None:
     """Render a synthetic city into a real dataset layout (the truth goes to OUT/_synth/)."""
     from pipeline.synth.dressd_layout import write_dressd_world
     from pipeline.synth.vigor_layout import write_vigor_world
@@ -46,8 +49,10 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
             raise click.BadParameter(f"{pano_size!r}: expected HxW with W = 2 H (equirectangular), "
                                      "e.g. 512x1024", param_hint="--pano-size")
         options["pano_size"] = (int(h), int(w))
+    if neighbour_tiles:
+        options["neighbour_tiles"] = True
     if options and layout != "vigor":
-        raise click.UsageError("--test-fraction and --pano-size apply to --layout vigor only")
+        raise click.UsageError("--test-fraction, --pano-size and --neighbour-tiles apply to --layout vigor only")
     writer = write_vigor_world if layout == "vigor" else write_dressd_world
     info = writer(out, panoramas=panoramas, seed=seed, workers=workers, **options)
     click.echo(f"synth {layout}: {info['panoramas']} panoramas, {info['satellite']} satellite "

@@ -16,6 +16,7 @@ import difflib
 import math
 
 from viewbridge.errors import UserError
+from viewbridge.model.config import CHOICES as MODEL_CHOICES
 
 
 class ConfigError(UserError):
@@ -56,6 +57,17 @@ RULES = {
     "train.checkpoint_every": _at_least(0), "train.max_steps": _at_least(1),
     "stream.batch_size": _at_least(1), "stream.num_workers": _at_least(0), "stream.decode_threads": _at_least(1),
     "stream.shuffle_buffer": _at_least(1),
+}
+# string keys with a fixed set of values (a typo gets the closest one suggested)
+CHOICES = {
+    "sat.codec": ("png", "jpg"), "sat.png_strategy": ("default", "rle", "filtered"), "sat.fit": ("gsd", "tile"),
+    "sat.fill": ("pad", "mosaic"), "depth_format": ("dressd", "png16_mm", "npy_m"),
+    "valid_distance": ("horizontal", "3d"), "dinov2.normalize": ("none", "imagenet"),
+    "dinov2.dtype": ("float16", "int8"), "height.scale_rule": ("range", "per_unit"),
+    "train.lr_schedule": ("constant", "cosine"), "train.match_anchors": ("matches", "uniform"),
+    "stream.dequantize": ("device", "cpu"), "backbone.source": ("cached", "online"),
+    "backbone.normalize": ("none", "imagenet"),
+    **{f"model.{key}": values for key, values in MODEL_CHOICES.items()},
 }
 NUMBER_OR_STRING = frozenset({"stream.orientation"})  # "known", "unknown" or a limit in degrees
 
@@ -113,6 +125,8 @@ def check_value(dotted: str, value, schema: dict, where: str) -> None:
     problem = _type_problem(dotted, value, node)
     if problem is None and any(not math.isfinite(v) for v in _numbers(value)):
         problem = "a finite number"
+    if problem is None and dotted in CHOICES and value not in CHOICES[dotted]:
+        problem = f"one of {', '.join(CHOICES[dotted])}{_suggest(str(value), CHOICES[dotted])}"
     if problem is None and dotted in RULES and _numbers(value):
         test, expected = RULES[dotted]
         if not all(test(v) for v in _numbers(value)):

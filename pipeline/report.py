@@ -165,8 +165,8 @@ def _geometry(index: list[dict], out: Path) -> str:
     rows = []
     for city in sorted({r["city"] for r in index}):
         rs = [r for r in index if r["city"] == city]
-        valid = [(r["sat_valid_x1"] - r["sat_valid_x0"]) * (r["sat_valid_y1"] - r["sat_valid_y0"]) / r["sat_size"] ** 2
-                 for r in rs]
+        valid = [r.get("sat_real_fraction", (r["sat_valid_x1"] - r["sat_valid_x0"]) *
+                       (r["sat_valid_y1"] - r["sat_valid_y0"]) / r["sat_size"] ** 2) for r in rs]
         rows.append([city, len(rs), f"{np.median([r['gsd'] for r in rs]):.3f}",
                      f"{np.median([r['src_gsd'] for r in rs]):.4f}", f"{np.mean(valid):.3f}", f"{min(valid):.3f}"])
     size = float(index[0]["sat_size"])
@@ -182,7 +182,7 @@ def _geometry(index: list[dict], out: Path) -> str:
                         'alt="camera height"><figcaption>camera heights</figcaption></figure>')
     else:
         pictures.append("<p>camera heights: not recorded in this layout</p>")
-    return ("<h2>Geometry</h2>" + _table(["city", "samples", "crop GSD m/px", "source GSD m/px", "valid share mean",
+    return ("<h2>Geometry</h2>" + _table(["city", "samples", "crop GSD m/px", "source GSD m/px", "real imagery mean",
                                           "valid share min"], rows)
             + '<div class="grid">' + "".join(pictures) + "</div>")
 

@@ -11,7 +11,7 @@ from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.remote import NotRegularFileError, RemoteReadError, read_url
 from pipeline.stages import cvfm
 from pipeline.stages.panorama import align_panorama, residual_yaw
-from pipeline.stages.satellite import crop_geometry, warp_crop
+from pipeline.stages.satellite import covered_box, crop_geometry, mosaic_coverage, mosaic_crop, warp_crop
 from viewbridge import geometry
 
 MAX_INPUT_BYTES = 256 << 20  # a raw image or label side file larger than this is not an input (bad_size)
@@ -57,7 +57,14 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
         tile_hw = source_images.header_size(tile_bytes, sample.sat_path, src_sat_hw)
     cam_src, src_gsd = satellite_geometry(sample, tile_hw)
     shift = split_shift(sample, sat_cfg)
-    crop = crop_geometry(tile_hw[1], src_gsd, cam_src, sat_cfg["size"], sat_cfg["gsd"], shift)
+    crop = crop_geometry(tile_hw[1], src_gsd, cam_src, sat_cfg["size"], crop_gsd(sat_cfg, src_gsd, tile_hw), shift)
+    neighbours = sample.extra.get("neighbours", [])  # sat.fill: mosaic (VIGOR's tile grid)
+    if neighbours:
+        covered = mosaic_coverage(crop, tile_hw[1], [(dx, dy) for _, dx, dy in neighbours])
+        valid_box, real = covered_box(covered), float(covered.mean())
+    else:
+        valid_box = crop.valid_box
+        real = (valid_box[2] - valid_box[0]) * (valid_box[3] - valid_box[1]) / crop.size**2
     row = {
         "key": sample.key, "group": sample.group, "city": sample.city,
         "lat": sample.lat, "lon": sample.lon, "cam_x": crop.cam_x, "cam_y": crop.cam_y,
@@ -65,8 +72,8 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
         "pano_name": sample.pano_name, "sat_name": sample.sat_name, "sat_index": sample.sat_index,
         "same_area": sample.roles.get("same_area", ""), "cross_area": sample.roles.get("cross_area", ""),
         "pano_height": dst_hw[0], "pano_width": dst_hw[1], "sat_size": sat_cfg["size"],
-        "sat_valid_x0": crop.valid_box[0], "sat_valid_y0": crop.valid_box[1],
-        "sat_valid_x1": crop.valid_box[2], "sat_valid_y1": crop.valid_box[3],
+        "sat_valid_x0": valid_box[0], "sat_valid_y0": valid_box[1],
+        "sat_valid_x1": valid_box[2], "sat_valid_y1": valid_box[3], "sat_real_fraction": real,
         "src_cam_x": cam_src[0], "src_cam_y": cam_src[1], "src_gsd": src_gsd,
     }
     if "rands" in sample.extra:
@@ -76,10 +83,23 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
     if not with_images:
         return row, []
     codec = sat_cfg["codec"]
+    if neighbours:
+        others = [(source_images.decode(read_bytes(path), path, src_sat_hw), dx, dy) for path, dx, dy in neighbours]
+        sat = mosaic_crop(tile, crop, others)
+    else:
+        sat = warp_crop(tile, crop)
     return row, [
         ("pano.jpg", encode_member("pano.jpg", pano, pano_cfg)),
-        (f"sat.{codec}", encode_member(f"sat.{codec}", warp_crop(tile, crop), sat_cfg)),
+        (f"sat.{codec}", encode_member(f"sat.{codec}", sat, sat_cfg)),
     ]
+
+
+def crop_gsd(sat_cfg: dict, src_gsd: float, tile_hw: tuple[int, int]) -> float:
+    """Metres per crop pixel: ``sat.gsd`` for every crop (``sat.fit: gsd``), or FG2's whole tile
+    resized to ``sat.size`` (``sat.fit: tile``: the tile's own GSD times its width over the size)."""
+    if sat_cfg["fit"] == "tile":
+        return src_gsd * tile_hw[1] / sat_cfg["size"]
+    return float(sat_cfg["gsd"])
 
 
 def split_shift(sample: Sample, sat_cfg: dict) -> tuple[float, float]:

@@ -14,6 +14,7 @@ import pytest
 
 from pipeline.config import load_config
 from pipeline.jobs import prepare
+from pipeline.sources import vigor
 from pipeline.sources.vigor import read_vigor
 from pipeline.synth.vigor_layout import write_vigor_world
 
@@ -78,8 +79,7 @@ def small_config(*extra: str) -> dict:
 
 def run_prepare(root: Path, out: Path, config: dict | None = None, workers: int = 2, **kw):
     config = config or small_config()
-    source = read_vigor(str(root), config["labels"], config["semi_positives"],
-                        config["val_fraction"], config["split_seed"])
+    source = vigor.read(str(root), config)
     return prepare(source, config, out, workers=workers, progress=False, **kw)
 
 

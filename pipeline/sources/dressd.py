@@ -16,6 +16,7 @@ import functools
 
 import fsspec
 
+from pipeline.config_schema import ConfigError
 from pipeline.records import Sample
 from pipeline.sources import common
 
@@ -114,6 +115,9 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
 
 def read(root: str, config: dict, accept: set[str] | None = None) -> common.SourceIndex:
     """The registry's reader: :func:`read_dressd` with the config's split settings."""
+    if config["sat"]["fill"] != "pad":
+        raise ConfigError(f"sat.fill={config['sat']['fill']}: only VIGOR's tiles form a grid named by their "
+                          "centres; DReSS-D's 1280-px tiles cover every crop (use sat.fill=pad)")
     return read_dressd(root, config["val_fraction"], config["split_seed"], accept)
 
 

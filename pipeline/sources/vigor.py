@@ -23,6 +23,7 @@ from pipeline.sources.common import (
     protocol_roles,
     read_label_text,
 )
+from pipeline.sources.vigor_tiles import TileGrid
 from viewbridge import geometry
 
 CITIES = ("NewYork", "Seattle", "SanFrancisco", "Chicago")
@@ -93,8 +94,9 @@ def _parse_entry(line: str) -> tuple[str, str, dict]:
 
 
 def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
-               val_fraction: float = 0.2, split_seed: int = 0) -> SourceIndex:
-    """Build the source index of a VIGOR root (full or partial download)."""
+               val_fraction: float = 0.2, split_seed: int = 0, mosaic_extent_m: float | None = None) -> SourceIndex:
+    """Build the source index of a VIGOR root (full or partial download). With ``mosaic_extent_m``
+    (the crop's side in metres) each sample lists the city's tiles its crop reaches into."""
     fs, base, folder = open_root(root, labels)
     samples: list[Sample] = []
     quarantine: list[QuarantineRow] = []
@@ -110,6 +112,7 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
         scan.lacks(city, [join(city_folder, f"{LABEL_FILES[role]}.txt") for role, f in files.items() if f is None])
         panos = file_names(fs, join(base, city, "panorama"))
         sats = file_names(fs, join(base, city, "satellite"))
+        grid = TileGrid(sats) if mosaic_extent_m else None
         label_lines = [scan.add_labels(role, *files[role], "\n".join(files[role][1]))
                        for role in ("train", "test", "all") if files[role] is not None]
         entries, counted = collect_entries(city, label_lines, _parse_entry, quarantine)
@@ -131,12 +134,15 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                                                    "satellite image listed in the labels"))
                     continue
                 cam_x, cam_y = geometry.vigor_delta_to_camera_px(d_row, d_col)
+                extra = {} if grid is None else {"neighbours": [
+                    (join(base, city, "satellite", name), dx, dy)
+                    for name, dx, dy in grid.neighbours(sat, mosaic_extent_m / 2 / geometry.VIGOR_GSD[city])]}
                 samples.append(Sample(
                     key=skey, city=city, pano_path=join(base, city, "panorama", pano),
                     sat_path=join(base, city, "satellite", sat), pano_name=pano, sat_name=sat,
                     lat=float(lat), lon=float(lon), cam_x_src=float(cam_x), cam_y_src=float(cam_y),
                     src_gsd=geometry.VIGOR_GSD[city], yaw=0.0, roles=roles, source=entry["source"],
-                    sat_index=k))
+                    sat_index=k, extra=extra))
             inputs += (min(len(entry["sats"]), 4) - 1) if semi_positives else 0
     if not scan.present:
         raise LayoutError(f"{root}: none of the VIGOR cities {', '.join(CITIES)} has labels under "
@@ -148,7 +154,10 @@ def read(root: str, config: dict, accept: set[str] | None = None) -> SourceIndex
     """The registry's reader: :func:`read_vigor` with the config's label and split settings."""
     if accept:
         raise LayoutError("VIGOR has no accept list: every labelled panorama is an input")
-    return read_vigor(root, config["labels"], config["semi_positives"], config["val_fraction"], config["split_seed"])
+    sat = config["sat"]
+    mosaic = sat["size"] * sat["gsd"] if sat["fill"] == "mosaic" else None
+    return read_vigor(root, config["labels"], config["semi_positives"], config["val_fraction"], config["split_seed"],
+                      mosaic)
 
 
 SOURCE = Source("vigor", "splits__corrected/<City>/{same_area_balanced_train,same_area_balanced_test,"

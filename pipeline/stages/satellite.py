@@ -1,9 +1,10 @@
 """The GSD-scaled satellite crop: a tile resampled to a target GSD and extent about its centre
-(or about a point shifted from it, DReSS-D's localization protocol)."""
+(or about a point shifted from it, DReSS-D's localization protocol). Beyond the tile the crop is
+black (``sat.fill: pad``) or comes from the neighbouring tiles (``mosaic``)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -40,12 +41,77 @@ def crop_geometry(tile_px: int, tile_gsd: float, cam_xy: tuple[float, float], si
                         (x0, y0, x1, y1))
 
 
-def warp_crop(tile: np.ndarray, geo: CropGeometry) -> np.ndarray:
+def warp_crop(tile: np.ndarray, geo: CropGeometry, border: int = cv2.BORDER_CONSTANT) -> np.ndarray:
     """Resample ``tile`` into the crop ``geo`` describes (bilinear); black beyond the tile."""
     # OpenCV addresses pixel centres at integer coordinates: x_cv = x - 0.5 on both sides.
     sx, sy = geo.offset_x + 0.5 * geo.scale - 0.5, geo.offset_y + 0.5 * geo.scale - 0.5
     matrix = np.float32([[geo.scale, 0, sx], [0, geo.scale, sy]])
-    return cv2.warpAffine(tile, matrix, (geo.size, geo.size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.warpAffine(tile, matrix, (geo.size, geo.size), flags=cv2.INTER_LINEAR, borderMode=border)
+
+
+def _source_coords(geo: CropGeometry, dx: float, dy: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates, in a tile centred (dx, dy) tile px from the crop's tile, of the crop's
+    column and row centres."""
+    centres = np.arange(geo.size) + 0.5
+    return (centres - geo.offset_x) / geo.scale - dx, (centres - geo.offset_y) / geo.scale - dy
+
+
+def _tile_masks(geo: CropGeometry, tile_px: int, dx: float, dy: float) -> tuple[np.ndarray, np.ndarray]:
+    """Crop pixels this tile gives with all four bilinear neighbours inside it, and those whose
+    centre is inside it at all (the half-pixel rim, where the edge pixel is repeated)."""
+    xs, ys = _source_coords(geo, dx, dy)
+    full = ((ys >= 0.5) & (ys <= tile_px - 0.5))[:, None] & ((xs >= 0.5) & (xs <= tile_px - 0.5))[None]
+    inside = ((ys >= 0) & (ys <= tile_px))[:, None] & ((xs >= 0) & (xs <= tile_px))[None]
+    return full, inside
+
+
+def mosaic_coverage(geo: CropGeometry, tile_px: int, offsets: list[tuple[float, float]]) -> np.ndarray:
+    """Crop pixels that real imagery covers: the crop's tile and its neighbours at ``offsets``."""
+    covered = np.zeros((geo.size, geo.size), bool)
+    for dx, dy in [(0.0, 0.0), *offsets]:
+        covered |= _tile_masks(geo, tile_px, dx, dy)[1]
+    return covered
+
+
+def covered_box(covered: np.ndarray) -> tuple[float, float, float, float]:
+    """The box grown from the crop's centre pixel while each new row or column is fully covered."""
+    size = covered.shape[0]
+    x0 = y0 = size // 2
+    x1, y1 = x0 + 1, y0 + 1
+    if not covered[y0, x0]:
+        return 0.0, 0.0, 0.0, 0.0
+    grown = True
+    while grown:
+        grown = False
+        if x0 > 0 and covered[y0:y1, x0 - 1].all():
+            x0, grown = x0 - 1, True
+        if x1 < size and covered[y0:y1, x1].all():
+            x1, grown = x1 + 1, True
+        if y0 > 0 and covered[y0 - 1, x0:x1].all():
+            y0, grown = y0 - 1, True
+        if y1 < size and covered[y1, x0:x1].all():
+            y1, grown = y1 + 1, True
+    return float(x0), float(y0), float(x1), float(y1)
+
+
+def mosaic_crop(tile: np.ndarray, geo: CropGeometry, neighbours: list[tuple[np.ndarray, float, float]]) -> np.ndarray:
+    """The crop with pixels beyond ``tile`` taken from ``neighbours`` (image, dx, dy: its centre's
+    offset in tile pixels, east and south), resampled with the same transform. Each pixel comes from
+    the nearest tile (the crop's own first) that holds its whole bilinear footprint, else from one
+    whose edge it touches (the edge pixel repeated); pixels no tile covers stay black. The crop's own
+    tile gives the same pixels as :func:`warp_crop` wherever its footprint is whole."""
+    out = np.zeros((geo.size, geo.size) + tile.shape[2:], tile.dtype)
+    filled = np.zeros((geo.size, geo.size), bool)
+    tiles = [(tile, 0.0, 0.0), *neighbours]
+    masks = [_tile_masks(geo, image.shape[1], dx, dy) for image, dx, dy in tiles]
+    for which, border in ((0, cv2.BORDER_CONSTANT), (1, cv2.BORDER_REPLICATE)):  # full footprints, then rims
+        for (image, dx, dy), mask in zip(tiles, masks, strict=True):
+            take = mask[which] & ~filled
+            if take.any():
+                moved = replace(geo, offset_x=geo.offset_x + geo.scale * dx, offset_y=geo.offset_y + geo.scale * dy)
+                out[take] = warp_crop(image, moved, border)[take]
+                filled |= take
+    return out
 
 
 def gsd_crop(tile: np.ndarray, tile_gsd: float, cam_xy: tuple[float, float], size: int,

@@ -73,8 +73,13 @@ def _render_tile(job):
 
 def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, workers: int = 2,
                       cities: tuple[str, ...] = CITIES, jpeg_quality: int = 95,
-                      test_fraction: float = 0.5, pano_size: tuple[int, int] = (PANO_H, PANO_W)) -> dict:
+                      test_fraction: float = 0.5, pano_size: tuple[int, int] = (PANO_H, PANO_W),
+                      neighbour_tiles: bool = False) -> dict:
     """Render a VIGOR-layout world with ``panoramas`` cameras spread over ``cities``.
+
+    The satellite folder holds the tiles the labels name; with ``neighbour_tiles`` also every tile
+    of the grid next to one of them, as VIGOR's folder covers its area (what ``sat.fill: mosaic`` reads).
+    Returns the counts and the rendered scenes (for exact renders).
 
     ``test_fraction`` of each city's panoramas go to the same-area test list (VIGOR: half).
     ``pano_size`` (height, width): VIGOR's 1024 x 2048 unless a test needs many panoramas fast;
@@ -101,28 +106,34 @@ def write_vigor_world(out: str | Path, panoramas: int = 200, seed: int = 0, work
                                float(rng.uniform(2.0, 3.0))))
         (out / city / "panorama").mkdir(parents=True, exist_ok=True)
         (out / city / "satellite").mkdir(parents=True, exist_ok=True)
-        tiles, lines = {}, []
+        tiles, lines, grid = {}, [], set()
         for cam in cams:
             fields = [cam.filename]
             for i, j in _label_tiles(city, frame, cam):
                 lat, lon = _tile_latlon(city, frame, i, j)
                 name = _tile_name(lat, lon)
                 tiles[name] = (lat, lon)
+                grid.add((i, j))
                 d_row, d_col = geometry.mercator_delta(cam.lat, cam.lon, lat, lon)
                 fields += [name, f"{round(d_row):.1f}", f"{round(d_col):.1f}"]
             lines.append(" ".join(fields))
             pano_jobs.append((city, cam.east, cam.north, cam.height,
                               str(out / city / "panorama" / cam.filename), jpeg_quality, pano_size))
             truth["panoramas"].append({**cam.__dict__, "file": cam.filename, "yaw": 0.0})
+        if neighbour_tiles:
+            for i, j in {(i + a, j + b) for i, j in grid for a in (-1, 0, 1) for b in (-1, 0, 1)}:
+                lat, lon = _tile_latlon(city, frame, i, j)
+                tiles[_tile_name(lat, lon)] = (lat, lon)
         for name, (lat, lon) in sorted(tiles.items()):
             tile_jobs.append((city, frame, lat, lon, str(out / city / "satellite" / name)))
         _write_splits(out, city, lines, sorted(tiles), rng, test_fraction)
         truth["cities"][city] = {"lat0": frame.lat0, "lon0": frame.lon0, "gsd0": frame.gsd0}
         save_scene(out, city, scene)
+    scenes = dict(SCENES)
     run_pool([(_render_tile, j) for j in tile_jobs] + [(_render_pano, j) for j in pano_jobs], workers)
     (out / "_synth").mkdir(exist_ok=True)
     (out / "_synth" / "truth.json").write_text(json.dumps(truth, indent=1))
-    return {"panoramas": len(pano_jobs), "satellite": len(tile_jobs), "cities": list(cities)}
+    return {"panoramas": len(pano_jobs), "satellite": len(tile_jobs), "cities": list(cities), "scenes": scenes}
 
 
 def _write_splits(out: Path, city: str, lines: list[str], tiles: list[str], rng,

@@ -8,9 +8,11 @@ from dataclasses import asdict, dataclass
 
 from viewbridge.errors import UserError
 
-ENCODER_CHOICES = {"head": ("mlp", "fg2"), "activation": ("relu", "gelu"), "token_input": ("raw", "projected"),
-                   "query_pos": ("none", "learned"), "query_init": ("uniform", "normal"),
-                   "height_offsets": ("shared", "per_height")}
+# the values each string option takes (the config schema suggests the closest of them for a typo)
+CHOICES = {"surface": ("accumulated", "weighted", "max", "fg2"), "dustbin": ("vector", "scalar"),
+           "eval_matches": ("multinomial", "topk"), "known_yaw": ("solve", "given"), "head": ("mlp", "fg2"),
+           "activation": ("relu", "gelu"), "token_input": ("raw", "projected"), "query_pos": ("none", "learned"),
+           "query_init": ("uniform", "normal"), "height_offsets": ("shared", "per_height")}
 
 # the encoder before FG2's details were options: what a checkpoint without these keys was trained with
 PRE_FG2_ENCODER = {"activation": "gelu", "token_input": "projected", "query_pos": "learned", "query_init": "normal",
@@ -56,13 +58,7 @@ class ModelConfig:
     head_layers: int = 3  # fg2: linear-attention layers
 
     def __post_init__(self):
-        if self.known_yaw not in ("solve", "given"):
-            raise UserError(f"model.known_yaw={self.known_yaw!r}: expected solve or given")
-        if self.dustbin not in ("vector", "scalar"):
-            raise UserError(f"model.dustbin={self.dustbin!r}: expected vector or scalar")
-        if self.eval_matches not in ("multinomial", "topk"):
-            raise UserError(f"model.eval_matches={self.eval_matches!r}: expected multinomial or topk")
-        for name, allowed in ENCODER_CHOICES.items():
+        for name, allowed in CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise UserError(f"model.{name}={getattr(self, name)!r}: expected {' or '.join(allowed)}")
         if self.token_input == "raw" and self.d_model != self.feature_dim:
