@@ -11,7 +11,15 @@ from pipeline.records import BadInput, QuarantineRow, Sample
 from pipeline.remote import NotRegularFileError, RemoteReadError, read_url
 from pipeline.stages import cvfm
 from pipeline.stages.panorama import align_panorama, residual_yaw
-from pipeline.stages.satellite import covered_box, crop_geometry, mosaic_coverage, mosaic_crop, warp_crop
+from pipeline.stages.satellite import (
+    covered_box,
+    crop_geometry,
+    mosaic_coverage,
+    mosaic_crop,
+    mosaic_owners,
+    mosaic_plan,
+    warp_crop,
+)
 from viewbridge import geometry
 
 MAX_INPUT_BYTES = 256 << 20  # a raw image or label side file larger than this is not an input (bad_size)
@@ -60,7 +68,9 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
     crop = crop_geometry(tile_hw[1], src_gsd, cam_src, sat_cfg["size"], crop_gsd(sat_cfg, src_gsd, tile_hw), shift)
     neighbours = sample.extra.get("neighbours", [])  # sat.fill: mosaic (VIGOR's tile grid)
     if neighbours:
-        covered = mosaic_coverage(crop, tile_hw[1], [(dx, dy) for _, dx, dy in neighbours])
+        plan = mosaic_plan(crop, tile_hw[1], [(dx, dy) for _, dx, dy in neighbours])
+        neighbours = [neighbours[i] for i in mosaic_owners(plan)]  # only the tiles that give pixels are read
+        covered = mosaic_coverage(plan)
         valid_box, real = covered_box(covered), float(covered.mean())
     else:
         valid_box = crop.valid_box

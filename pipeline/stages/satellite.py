@@ -65,12 +65,28 @@ def _tile_masks(geo: CropGeometry, tile_px: int, dx: float, dy: float) -> tuple[
     return full, inside
 
 
-def mosaic_coverage(geo: CropGeometry, tile_px: int, offsets: list[tuple[float, float]]) -> np.ndarray:
-    """Crop pixels that real imagery covers: the crop's tile and its neighbours at ``offsets``."""
-    covered = np.zeros((geo.size, geo.size), bool)
-    for dx, dy in [(0.0, 0.0), *offsets]:
-        covered |= _tile_masks(geo, tile_px, dx, dy)[1]
-    return covered
+def mosaic_plan(geo: CropGeometry, tile_px: int, offsets: list[tuple[float, float]]) -> list[list[np.ndarray]]:
+    """For the crop's tile and each neighbour at ``offsets`` (in that order): the crop pixels it gives
+    with its whole bilinear footprint, then those on its half-pixel rim. Nearer tiles come first
+    (the crop's own first), so each pixel has one owner; a tile that owns none need not be read."""
+    filled = np.zeros((geo.size, geo.size), bool)
+    masks = [_tile_masks(geo, tile_px, dx, dy) for dx, dy in [(0.0, 0.0), *offsets]]
+    plan = [[np.zeros_like(filled), np.zeros_like(filled)] for _ in masks]
+    for which in (0, 1):
+        for owner, mask in zip(plan, masks, strict=True):
+            owner[which] = mask[which] & ~filled
+            filled |= owner[which]
+    return plan
+
+
+def mosaic_coverage(plan: list[list[np.ndarray]]) -> np.ndarray:
+    """Crop pixels that real imagery covers under ``plan``."""
+    return np.logical_or.reduce([mask for owner in plan for mask in owner])
+
+
+def mosaic_owners(plan: list[list[np.ndarray]]) -> list[int]:
+    """Indices (into the neighbour offsets) of the neighbours that own a pixel."""
+    return [i for i, owner in enumerate(plan[1:]) if owner[0].any() or owner[1].any()]
 
 
 def covered_box(covered: np.ndarray) -> tuple[float, float, float, float]:
@@ -96,21 +112,18 @@ def covered_box(covered: np.ndarray) -> tuple[float, float, float, float]:
 
 def mosaic_crop(tile: np.ndarray, geo: CropGeometry, neighbours: list[tuple[np.ndarray, float, float]]) -> np.ndarray:
     """The crop with pixels beyond ``tile`` taken from ``neighbours`` (image, dx, dy: its centre's
-    offset in tile pixels, east and south), resampled with the same transform. Each pixel comes from
-    the nearest tile (the crop's own first) that holds its whole bilinear footprint, else from one
-    whose edge it touches (the edge pixel repeated); pixels no tile covers stay black. The crop's own
-    tile gives the same pixels as :func:`warp_crop` wherever its footprint is whole."""
+    offset in tile pixels, east and south), resampled with the same transform, each pixel from its
+    owner in :func:`mosaic_plan` (the edge pixel repeated on a rim); pixels no tile covers stay black.
+    The crop's own tile gives the same pixels as :func:`warp_crop` wherever its footprint is whole."""
     out = np.zeros((geo.size, geo.size) + tile.shape[2:], tile.dtype)
-    filled = np.zeros((geo.size, geo.size), bool)
     tiles = [(tile, 0.0, 0.0), *neighbours]
-    masks = [_tile_masks(geo, image.shape[1], dx, dy) for image, dx, dy in tiles]
-    for which, border in ((0, cv2.BORDER_CONSTANT), (1, cv2.BORDER_REPLICATE)):  # full footprints, then rims
-        for (image, dx, dy), mask in zip(tiles, masks, strict=True):
-            take = mask[which] & ~filled
-            if take.any():
-                moved = replace(geo, offset_x=geo.offset_x + geo.scale * dx, offset_y=geo.offset_y + geo.scale * dy)
-                out[take] = warp_crop(image, moved, border)[take]
-                filled |= take
+    plan = mosaic_plan(geo, tile.shape[1], [(dx, dy) for _, dx, dy in neighbours])
+    for (image, dx, dy), owner in zip(tiles, plan, strict=True):
+        moved = replace(geo, offset_x=geo.offset_x + geo.scale * dx, offset_y=geo.offset_y + geo.scale * dy)
+        for mask, border in zip(owner, (cv2.BORDER_CONSTANT, cv2.BORDER_REPLICATE), strict=True):
+            if mask.any():
+                where = mask[..., None] if out.ndim == 3 else mask
+                np.copyto(out, warp_crop(image, moved, border), where=where)
     return out
 
 
