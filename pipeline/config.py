@@ -78,10 +78,10 @@ def _sha(obj) -> str:
 
 def config_hash(config: dict) -> str:
     """sha256 of what changes the images stage's bytes (model stages and run-time keys excluded)."""
-    from pipeline.model_stages import STAGES
+    from pipeline.model_stages import stage_names
 
     relevant = copy.deepcopy(config)
-    for key in (*STAGES, *RUNTIME_KEYS):
+    for key in (*stage_names(), *RUNTIME_KEYS):
         relevant.pop(key, None)
     return _sha(relevant)
 

@@ -23,7 +23,7 @@ from pipeline import models
 from pipeline.atomic import TEMP_TAG, atomic_write
 from pipeline.config import config_hash, stage_hash
 from pipeline.members import encode_member
-from pipeline.model_stages import STAGES, model_stage
+from pipeline.model_stages import model_stage, stage_names
 from pipeline.model_stages.task import build_model_shard
 from pipeline.output_guard import check_not_foreign, claim_output, output_lock
 from pipeline.records import BadInput, QuarantineRow, Sample
@@ -340,13 +340,13 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
     seconds = finished - ready
     remove_temp_files(out)
     stale = []
-    for stage in STAGES:  # stages computed by earlier runs stay part of the dataset, if made from these images
+    for stage in stage_names():  # stages computed by earlier runs stay part of the dataset, if made from these images
         if stage not in model_markers and any(marker_path(out, stage, p).is_file() for p in plans):
             if found := _stage_markers(out, stage, plans, chash, markers):
                 model_markers[stage] = found
             else:
                 stale.append(stage)
-    model_markers = {s: model_markers[s] for s in STAGES if s in model_markers}  # the registry's order, always
+    model_markers = {s: model_markers[s] for s in stage_names() if s in model_markers}  # the registry's order, always
     ordered = [markers[p.name] for p in plans]
     stage_ordered = {s: [ms[p.name] for p in plans if p.name in ms] for s, ms in model_markers.items()}
     dropped = {k for ms in stage_ordered.values() for m in ms for k in m["missing_keys"]}

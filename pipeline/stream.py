@@ -26,7 +26,7 @@ from pipeline.buffer_pool import BufferPool
 from pipeline.dataset import Dataset
 from pipeline.manifest import load_manifest, shard_url
 from pipeline.members import MemberError, decode_image_into, decode_member, image_shape
-from pipeline.model_stages import stream_members
+from pipeline.model_stages import stream_fields
 from pipeline.remote import LocalVerifier, ShardCache, check_inside, check_relative_url, default_stamp_dir, is_local
 from pipeline.shards import index_samples, read_spans
 from pipeline.stages.features import decode_tokens
@@ -35,7 +35,13 @@ from viewbridge import geometry
 from viewbridge.errors import UserError
 
 # Stream field -> the tar member extensions that can hold it: the images stage's, then every model stage's.
-FIELD_MEMBERS = {"pano": ("pano.jpg",), "sat": ("sat.png", "sat.jpg"), "meta": ("json",), **stream_members()}
+IMAGE_MEMBERS = {"pano": ("pano.jpg",), "sat": ("sat.png", "sat.jpg"), "meta": ("json",)}
+
+
+def field_members() -> dict[str, tuple[str, ...]]:
+    """Stream field -> the member extensions that can hold it: the images stage's, then every
+    registered model stage's (read when a stream opens, so a stage registered later is known)."""
+    return {**IMAGE_MEMBERS, **{f: (spec.member,) for f, spec in stream_fields().items()}}
 IMAGE_FIELDS = ("pano", "sat")  # decoded straight into the batch's uint8 buffers
 ORIENTATIONS = ("known", "unknown")
 
@@ -131,11 +137,11 @@ def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]
         raise StreamError(f"{config.manifest_url}: no split {config.split!r}; "
                           f"available: all, {', '.join(sorted(manifest['splits']))}")
     yaw_limit(config.orientation)
-    members = {}
+    members, known = {}, field_members()
     for f in config.fields:
-        if f not in FIELD_MEMBERS:
-            raise StreamError(f"unknown field {f!r}; known: {', '.join(FIELD_MEMBERS)}")
-        ext = next((e for e in FIELD_MEMBERS[f] if e in manifest["fields"]), None)
+        if f not in known:
+            raise StreamError(f"unknown field {f!r}; known: {', '.join(known)}")
+        ext = next((e for e in known[f] if e in manifest["fields"]), None)
         if ext is None:
             raise StreamError(f"{config.manifest_url}: field {f!r} is not in this dataset (it has "
                               f"{', '.join(sorted(manifest['fields']))}); run its prepare stage first")
@@ -488,15 +494,12 @@ def collate(samples: list[dict], pool: BufferPool | None, images: dict[str, torc
     metas = [s["meta"] for s in samples]
     batch: dict = {"key": [s["key"] for s in samples], "city": [m["city"] for m in metas],
                    "is_pad": torch.tensor([s["is_pad"] for s in samples]), **images}
-    for f in ("grd_dino", "sat_dino", "height"):  # float16 as stored (or int8 + scales): the least to move
+    for f, spec in stream_fields().items():  # as each stage declares (int8 + scales when so stored)
         if f in samples[0]:
-            dtype = np.int8 if f"{f}_scale" in samples[0] else np.float16
+            dtype = np.int8 if f"{f}_scale" in samples[0] else np.dtype(spec.dtype)
             batch[f] = stacked([np.asarray(s[f], dtype) for s in samples], pool)
         if f"{f}_scale" in samples[0]:
             batch[f"{f}_scale"] = stacked([s[f"{f}_scale"] for s in samples], pool)
-    if "height_layer" in samples[0]:
-        layers = np.stack([s["height_layer"] for s in samples]).astype(np.int64)
-        batch["height_layer"] = torch.from_numpy(layers)
     batch.update(pose_labels(metas, [s["yaw"] for s in samples]))
     batch["gsd"] = torch.tensor([m["gsd"] for m in metas], dtype=torch.float32)
     batch["sat_size"] = torch.tensor([m["sat_size"] for m in metas])

@@ -15,19 +15,26 @@ from pipeline import models
 from pipeline.allocator import keep_freed_memory
 from pipeline.config import load_config
 from pipeline.dataset import Dataset, open_dataset
+from pipeline.model_stages import stream_fields
 from pipeline.stream import StreamError, dist_info, open_stream
 from viewbridge.evaluate import evaluate_loader, summarize
 from viewbridge.model.config import ModelConfig
 from viewbridge.train import TrainConfig, load_model, train
 
-FIELDS = ("grd_dino", "sat_dino", "height", "meta")
+
+def training_fields(manifest: dict, online: bool = False) -> tuple[str, ...]:
+    """What the trainer streams: the index row and every registered stage field it reads (``train``)
+    that the dataset has, or (``online``) that an online backbone computes; the model stages'
+    descriptions say which (pipeline.model_stages)."""
+    return ("meta", *(f for f, spec in stream_fields().items()
+                      if spec.train and (spec.member in manifest["fields"] or (online and spec.online_input))))
 
 
 def train_config(path: str, overrides: tuple[str, ...]) -> dict:
     return load_config("train/vigor", path, overrides)
 
 
-def _stream(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields=FIELDS, orientation=None,
+def _stream(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields: tuple[str, ...], orientation=None,
              distributed: bool = False):
     """The split's stream. ``stream.batch_size`` is the batch over all ranks: a distributed
     (training) stream reads this rank's share in batches of batch_size / world size. Training
@@ -44,16 +51,19 @@ def _stream(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields=FIELD
                        headings="random" if shuffle else "frozen", dequantize=s["dequantize"])
 
 
-def check_inputs(manifest: dict, split: str, cfg: dict, fields=FIELDS) -> tuple[str, ...]:
-    """The fields to stream; clear errors before any work when the dataset or backbone is lacking."""
+def check_inputs(manifest: dict, split: str, cfg: dict, fields: tuple[str, ...] | None = None) -> tuple[str, ...]:
+    """The fields to stream (default: :func:`training_fields`); clear errors before any work when the
+    dataset or backbone is lacking."""
+    source = cfg["backbone"]["source"]
+    fields = fields or training_fields(manifest, online=source == "online")
     if split not in manifest["splits"]:
         raise StreamError(f"no split {split!r}; available: {', '.join(sorted(manifest['splits']))}")
-    source = cfg["backbone"]["source"]
     if source == "online":
         if not cfg["backbone"]["weights"]:
             raise StreamError("backbone.source=online needs a DINOv2 folder (--dinov2 PATH)")
         models.check_dinov2(cfg["backbone"]["weights"])
-        fields = tuple({"grd_dino": "pano", "sat_dino": "sat"}.get(f, f) for f in fields)
+        online = {f: spec.online_input for f, spec in stream_fields().items() if spec.online_input}
+        fields = tuple(online.get(f, f) for f in fields)
     elif source != "cached":
         raise StreamError(f"backbone.source={source!r}: expected 'cached' or 'online'")
     else:
@@ -62,7 +72,7 @@ def check_inputs(manifest: dict, split: str, cfg: dict, fields=FIELDS) -> tuple[
             raise StreamError(f"the dataset has no cached DINOv2 features ({', '.join(missing)}); run "
                               "`pipeline prepare ... --stages dinov2 --dinov2 PATH` first, or train with "
                               "an online backbone (--dinov2 PATH)")
-    return tuple(f for f in fields if f != "height" or "height.npy" in manifest["fields"])
+    return fields
 
 
 def check_height_supervision(manifest: dict, cfg: dict) -> None:

@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import torch
 
-TOKEN_FIELDS = ("grd_dino", "sat_dino")
-
 
 def dequantize_tokens(batch: dict) -> dict:
     """int8 tokens with their per-token ``<field>_scale`` -> float16 on whatever device they are:
     ``float16(float32(q) * float32(scale))``, the same numbers as the CPU decode."""
     out = dict(batch)
-    for f in TOKEN_FIELDS:
-        scale = out.pop(f"{f}_scale", None)
-        if scale is not None:
-            out[f] = (out[f].to(torch.float32) * scale.to(torch.float32)).to(torch.float16)
+    for f in [k[: -len("_scale")] for k in batch if k.endswith("_scale")]:
+        scale = out.pop(f"{f}_scale")
+        out[f] = (out[f].to(torch.float32) * scale.to(torch.float32)).to(torch.float16)
     return out
 
 

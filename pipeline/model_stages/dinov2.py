@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from pipeline import models
-from pipeline.model_stages.spec import ModelStage
+from pipeline.model_stages.spec import ModelStage, StreamField
 from pipeline.shards import npy_file_bytes, tar_bytes
 from pipeline.stages import features
 
@@ -94,5 +94,7 @@ def time_forward(config: dict) -> float:
 
 
 STAGE = ModelStage(name="dinov2", weights_flag="--dinov2", check_weights=models.check_dinov2, run=run,
-                   describe=describe, stream_fields={"grd_dino": "grd_dino.npy", "sat_dino": "sat_dino.npy"},
+                   describe=describe, stream_fields={
+                       "grd_dino": StreamField("grd_dino.npy", "float16", online_input="pano"),
+                       "sat_dino": StreamField("sat_dino.npy", "float16", online_input="sat")},
                    stored_bytes=stored_bytes, time_forward=time_forward)

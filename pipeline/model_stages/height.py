@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from pipeline import models
-from pipeline.model_stages.spec import ModelStage
+from pipeline.model_stages.spec import ModelStage, StreamField
 from pipeline.shards import npy_file_bytes, tar_bytes
 from pipeline.stages import height as height_maps
 
@@ -74,5 +74,6 @@ def time_forward(config: dict) -> float:
 
 STAGE = ModelStage(name="height", weights_flag="--depth-model", check_weights=models.check_depth_anything,
                    run=run, describe=describe,
-                   stream_fields={"height": "height.npy", "height_layer": "height_layer.npy"},
+                   stream_fields={"height": StreamField("height.npy", "float16"),
+                                  "height_layer": StreamField("height_layer.npy", "int64", train=False)},
                    stored_bytes=stored_bytes, time_forward=time_forward)
