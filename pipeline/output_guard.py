@@ -82,24 +82,29 @@ def output_lock(out: Path, dataset: str, chash: str):
     path = out / LOCK_NAME
     me = {"host": socket.gethostname(), "pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
           "dataset": dataset, "config_hash": chash}
-    for _ in range(3):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            holder = _holder(path)
-            if holder is not None and (holder.get("host") != me["host"] or _alive(holder["pid"])):
-                raise OutputBusyError(
-                    f"{out}: another prepare job is writing here (pid {holder['pid']} on {holder.get('host')}, "
-                    f"started {holder.get('started')}, dataset {holder.get('dataset')}, config "
-                    f"{str(holder.get('config_hash'))[:12]}); wait for it, or remove {path} if that job is dead"
-                ) from None
-            path.unlink(missing_ok=True)  # stale: its holder is gone
-            continue
-        with os.fdopen(fd, "w") as f:
-            json.dump(me, f)
-        break
-    else:
-        raise OutputBusyError(f"{path}: could not take the lock (it keeps reappearing)")
+    # the lock appears whole: written to a file of our own, then hard-linked into place (atomic, and
+    # refused when the lock exists), so no job ever reads a half-written lock and takes it for stale
+    mine = out / f".{LOCK_NAME}.{socket.gethostname()}.{os.getpid()}"
+    mine.write_text(json.dumps(me))
+    try:
+        for _ in range(3):
+            try:
+                os.link(mine, path)
+            except FileExistsError:
+                holder = _holder(path)
+                if holder is not None and (holder.get("host") != me["host"] or _alive(holder["pid"])):
+                    raise OutputBusyError(
+                        f"{out}: another prepare job is writing here (pid {holder['pid']} on {holder.get('host')}, "
+                        f"started {holder.get('started')}, dataset {holder.get('dataset')}, config "
+                        f"{str(holder.get('config_hash'))[:12]}); wait for it, or remove {path} if that job is dead"
+                    ) from None
+                path.unlink(missing_ok=True)  # stale (its holder is gone) or garbage from an older version
+                continue
+            break
+        else:
+            raise OutputBusyError(f"{path}: could not take the lock (it keeps reappearing)")
+    finally:
+        mine.unlink(missing_ok=True)
     try:
         yield
     finally:
