@@ -6,7 +6,13 @@ import sys
 
 import click
 
+from pipeline.console import configure, progress, say, verbosity
+from pipeline.provenance import package_version
 from pipeline.sources import PREPARE_DATASETS
+
+EXIT_CODES = ("Exit codes: 0 done; 1 a user error (one line on stderr saying what and where); 2 a usage error "
+              "(a wrong option); 70 an internal error, a bug (one line; the traceback with -v); 130 interrupted.")
+INTERNAL_ERROR = 70  # sysexits' EX_SOFTWARE
 
 ALLOW_PARTIAL = click.option(
     "--allow-partial", is_flag=True,
@@ -14,9 +20,23 @@ ALLOW_PARTIAL = click.option(
          "are named in the summary, the manifest's source.missing_split_files and the report.")
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
-def main() -> None:
+def show_version(ctx: click.Context, _param, value: bool) -> None:
+    if value and not ctx.resilient_parsing:
+        from pipeline.provenance import code_version, commit
+
+        click.echo(f"pipeline {code_version()} (viewbridge {package_version()}, commit {commit() or 'unknown'})")
+        ctx.exit()
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]}, epilog=EXIT_CODES)
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=show_version,
+              help="Print the package version and the commit it was built from, then exit.")
+@click.option("-v", "--verbose", count=True, help="More output: -v info logs (Dask, model loaders), -vv debug; "
+                                                   "an internal error shows its traceback.")
+@click.option("-q", "--quiet", is_flag=True, help="Errors only: no result lines, no progress bars.")
+def main(verbose: int, quiet: bool) -> None:
     """Turn raw cross-view datasets (VIGOR, DReSS-D) into verified, streamable shards."""
+    configure(-1 if quiet else verbose)
 
 
 @main.command()
@@ -24,7 +44,7 @@ def main() -> None:
               help="On-disk layout to write.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output root.")
 @click.option("--panoramas", default=200, show_default=True, help="Cameras, spread over the cities.")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Seed of the city, the cameras and the splits.")
 @click.option("--workers", default=2, show_default=True, help="Render processes.")
 @click.option("--test-fraction", type=click.FloatRange(0, 1), default=None,
               help="VIGOR: share of each city's panoramas in the same-area test list [default: 0.5, VIGOR's].")
@@ -55,12 +75,13 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
         raise click.UsageError("--test-fraction, --pano-size and --neighbour-tiles apply to --layout vigor only")
     writer = write_vigor_world if layout == "vigor" else write_dressd_world
     info = writer(out, panoramas=panoramas, seed=seed, workers=workers, **options)
-    click.echo(f"synth {layout}: {info['panoramas']} panoramas, {info['satellite']} satellite "
+    say(f"synth {layout}: {info['panoramas']} panoramas, {info['satellite']} satellite "
                f"tiles over {', '.join(info['cities'])} -> {out}")
 
 
 @main.command()
-@click.option("--dataset", type=click.Choice(PREPARE_DATASETS), required=True)
+@click.option("--dataset", type=click.Choice(PREPARE_DATASETS), required=True,
+              help="The raw layout under --root (its config: configs/<dataset>.yaml).")
 @click.option("--root", required=True, help="Dataset root: a local path or an fsspec URL.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--workers", default=2, show_default=True, help="LocalCluster worker processes.")
@@ -103,42 +124,44 @@ def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str |
     from pipeline.config import load_config
     from pipeline.jobs import prepare as run_prepare
     from pipeline.sources import read_source
-    from pipeline.summary import format_summary
+    from pipeline.summary import format_summary, no_manifest_line
 
     config = load_config(dataset, config_path, overrides)
     if max_error_rate is not None:
         config["max_error_rate"] = max_error_rate
-    if dinov2_path:
-        config["dinov2"]["weights"] = dinov2_path
-    if depth_path:
-        config["height"]["weights"] = depth_path
-    source = read_source(dataset, root, config, accept)
     stage_list = tuple(s.strip() for s in stages.split(",") if s.strip())
+    for flag, path, stage in (("--dinov2", dinov2_path, "dinov2"), ("--depth-model", depth_path, "height")):
+        if path and stage not in stage_list:
+            raise click.UsageError(f"{flag} {path} is given but --stages {','.join(stage_list)} does not run the "
+                                   f"{stage} stage: add it (--stages {','.join((*stage_list, stage))}) or drop {flag}")
+        if path:
+            config[stage]["weights"] = path
+    source = read_source(dataset, root, config, accept)
     if dry_run:
         from pipeline.preflight import format_plan, preflight
 
-        click.echo(format_plan(preflight(source, config, stage_list, workers)))
+        say(format_plan(preflight(source, config, stage_list, workers)))
         return
 
     def show_dashboard(client) -> None:
         link = getattr(client, "dashboard_link", None)
-        click.echo(f"dask: {client.scheduler.address} "
+        say(f"dask: {client.scheduler.address} "
                    f"dashboard: {link if link else 'unavailable (pip install bokeh)'}", err=True)
 
     result = run_prepare(source, config, out, workers=workers, scheduler=scheduler,
-                         overwrite=overwrite, progress=not no_progress, on_client=show_dashboard,
+                         overwrite=overwrite, progress=progress(no_progress), on_client=show_dashboard,
                          stages=stage_list, allow_partial=allow_partial, retry_quarantined=retry_quarantined)
-    click.echo(format_summary(result, dataset))
+    say(format_summary(result, dataset))
     if source.info.get("accept_list_unmatched"):
-        click.echo(f"  accept list: {len(source.info['accept_list_unmatched'])} entries match no pair",
-                   err=True)
+        say(f"  accept list: {len(source.info['accept_list_unmatched'])} entries match no pair", err=True)
     if result.manifest_path is None:
+        click.echo(f"Error: {no_manifest_line(result)} ({out})", err=True)
         sys.exit(1)
 
 
 @main.command("build-cvfm")
 @click.option("--root", required=True, help="DReSS-D root (local path or fsspec URL).")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder (resumed on a rerun).")
 @click.option("--max-distance", type=float, default=None, help="Valid-area radius in metres (default 30).")
 @click.option("--valid-distance", type=click.Choice(["horizontal", "3d"]), default=None,
               help="How the valid-area radius is measured from the camera centre (default horizontal; "
@@ -152,11 +175,12 @@ def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str |
               help="Comma-separated, as `prepare`: images,dinov2 caches the features a trained model reads "
                    "(`pipeline predict-matches`).")
 @click.option("--dinov2", "dinov2_path", default=None, help="DINOv2 weights folder (Hugging Face layout).")
-@click.option("--workers", default=2, show_default=True)
-@click.option("--scheduler", default=None)
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
-@click.option("--overwrite", is_flag=True)
-@click.option("--no-progress", is_flag=True)
+@click.option("--workers", default=2, show_default=True, help="LocalCluster worker processes.")
+@click.option("--scheduler", default=None, help="Use an existing Dask cluster (tcp://host:8786).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a configs/cvfm.yaml key (repeatable), e.g. --set shard_size=200.")
+@click.option("--overwrite", is_flag=True, help="Discard earlier output instead of resuming.")
+@click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
 @ALLOW_PARTIAL
 def build_cvfm(root, out, max_distance, valid_distance, accept_list, fields_only, stages, dinov2_path, workers,
                scheduler, overrides, overwrite, no_progress, allow_partial) -> None:
@@ -193,7 +217,7 @@ def report(manifest: str, out: str, audit_dir: str | None, thumbnails: int) -> N
     from pipeline.report import build_report
 
     page = build_report(manifest, out, audit_dir, thumbnails)
-    click.echo(f"report: {page} (open it in a browser)")
+    say(f"report: {page} (open it in a browser)")
 
 
 @main.command("audit-labels")
@@ -212,9 +236,9 @@ def audit_labels_cmd(root: str, dataset: str, labels: str, out: str) -> None:
     from pipeline.audit_labels import audit_dressd, audit_labels, format_table, write_outputs
 
     audit = audit_labels(root, labels) if dataset == "vigor" else audit_dressd(root)
-    click.echo(format_table(audit))
+    say(format_table(audit))
     for path in write_outputs(audit, Path(out)):
-        click.echo(f"wrote {path}")
+        say(f"wrote {path}")
 
 
 @main.command()
@@ -224,15 +248,15 @@ def verify(manifest: str, no_decode: bool) -> None:
     """Check a dataset's checksums, counts, schema, and that every sample decodes."""
     from pipeline.verify import verify as run_verify
 
-    report = run_verify(manifest, decode=not no_decode, progress=True)
-    click.echo(f"verify: {report.shards} shards, {report.samples} samples, "
+    report = run_verify(manifest, decode=not no_decode, progress=progress())
+    say(f"verify: {report.shards} shards, {report.samples} samples, "
                f"{report.bytes / 1e6:.1f} MB")
     if not report.ok:
-        click.echo(f"FAILED: {len(report.problems)} problem(s); first: {report.problems[0]}", err=True)
+        say(f"FAILED: {len(report.problems)} problem(s); first: {report.problems[0]}", err=True)
         for p in report.problems[1:10]:
-            click.echo(f"  also: {p}", err=True)
+            say(f"  also: {p}", err=True)
         sys.exit(1)
-    click.echo("OK")
+    say("OK")
 
 
 @main.command()
@@ -252,13 +276,14 @@ def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -
         meta = inspect_cvfm(dataset, key, out_png, matches)
     else:
         meta = inspect_images(dataset, key, out_png)
-    click.echo(f"inspect: {key} ({meta['city']}) -> {out_png}")
+    say(f"inspect: {key} ({meta['city']}) -> {out_png}")
 
 
 @main.command()
-@click.option("--out", default="demo", show_default=True, type=click.Path(file_okay=False))
-@click.option("--panoramas", default=60, show_default=True)
-@click.option("--workers", default=2, show_default=True)
+@click.option("--out", default="demo", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for the world, the dataset, the run and the report.")
+@click.option("--panoramas", default=60, show_default=True, help="Cameras of the synthetic world.")
+@click.option("--workers", default=2, show_default=True, help="Render and Dask worker processes.")
 def demo(out: str, panoramas: int, workers: int) -> None:
     """Synthesize a world, prepare it, verify it, and draw a sample (the main job, end to end)."""
     from pathlib import Path
@@ -276,7 +301,7 @@ def publish(manifest: str, dest: str) -> None:
     from pipeline.publish import publish as run_publish
 
     info = run_publish(manifest, dest)
-    click.echo(f"publish: {info['shards']} shards ({info['reused']} already there), {info['bytes'] / 1e6:.1f} MB "
+    say(f"publish: {info['shards']} shards ({info['reused']} already there), {info['bytes'] / 1e6:.1f} MB "
                f"-> {info['manifest']}")
 
 
@@ -286,14 +311,14 @@ def models() -> None:
 
 
 @models.command("tiny")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
-@click.option("--seed", default=0, show_default=True)
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the two model folders.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the random initialisation.")
 def models_tiny(out: str, seed: int) -> None:
     """Write tiny random-initialised DINOv2 and Depth Anything V2 folders (for tests and demos)."""
     from pipeline.models import make_tiny_models
 
     for name, path in make_tiny_models(out, seed).items():
-        click.echo(f"{name}: {path}")
+        say(f"{name}: {path}")
 
 
 @main.command("evaluate-matches")
@@ -316,10 +341,10 @@ def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -
         raise click.UsageError("give --matches and/or --dense")
     n_values = tuple(sorted({n_matches, *TOPK_TABLE})) if topk_table else (n_matches,)
     scores, info = evaluate(manifest, matches, dense, n_values)
-    click.echo(format_table(scores, info))
+    say(format_table(scores, info))
     if out_csv:
         write_csv(out_csv, scores)
-        click.echo(f"csv: {out_csv}")
+        say(f"csv: {out_csv}")
 
 
 @main.command("predict-matches")
@@ -345,8 +370,8 @@ def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -
               show_default=True, help="Dense: disparity (relative models) or metric depth; auto reads the model.")
 @click.option("--max-depth", "max_depth_m", type=float, default=35.0, show_default=True,
               help="Dense: drop points farther than this from the camera (3-D, metres).")
-@click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True)
-@click.option("--no-progress", is_flag=True)
+@click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True, help="Pairs per forward pass.")
+@click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
 def predict_matches_cmd(manifest, checkpoint, out_path, n_matches, policy, ransac, keys, dinov2_path, dense,
                         depth_path, ground_depth, depth_convention, max_depth_m, batch_size, no_progress) -> None:
     """A trained model's matches on CVFM pairs: sparse top-N (paper Tab. 3) or dense maps (supplementary)."""
@@ -355,15 +380,15 @@ def predict_matches_cmd(manifest, checkpoint, out_path, n_matches, policy, ransa
     opts = PredictOptions(n_matches=n_matches, policy=policy, ransac=ransac, keys=tuple(keys), dinov2=dinov2_path,
                           dense=dense, depth_model=depth_path, ground_depth=ground_depth,
                           depth_convention=depth_convention, max_depth_m=max_depth_m, batch_size=batch_size)
-    rows, fields, summary = predict(manifest, checkpoint, opts, progress=not no_progress)
+    rows, fields, summary = predict(manifest, checkpoint, opts, progress=progress(no_progress))
     if dense:
         write_dense(out_path, fields)
-        click.echo(f"dense: {summary['pairs']} pairs, {summary['dense_predictions']} correspondences "
+        say(f"dense: {summary['pairs']} pairs, {summary['dense_predictions']} correspondences "
                    f"(depth {summary['convention']}, median scale {summary['median_scale']:.4g} m per unit) "
                    f"-> {out_path}")
     else:
         write_sparse(out_path, rows, summary)
-        click.echo(f"sparse: {summary['pairs']} pairs x {n_matches} matches ({policy}, solver {summary['solver']}) "
+        say(f"sparse: {summary['pairs']} pairs x {n_matches} matches ({policy}, solver {summary['solver']}) "
                    f"-> {out_path}")
 
 
@@ -380,7 +405,8 @@ def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tupl
 
 @main.command("train")
 @click.option("--manifest", required=True, help="Prepared dataset with cached DINOv2 features.")
-@click.option("--split", default="same_area/train", show_default=True)
+@click.option("--split", default="same_area/train", show_default=True,
+              help="<protocol>/<role> of the manifest: same_area or cross_area, train / val / test.")
 @click.option("--config", "config_path", default=None, help="Training YAML (default configs/train/vigor.yaml).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="e.g. --set train.epochs=5")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder (resumes from last.pt).")
@@ -404,19 +430,20 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant
     cfg = train_config(config_path, (*VARIANTS[variant], *online_backbone(overrides, dinov2_path)))
     metrics = run_train(manifest, split, cfg, out, log=click.echo, allow_other_dataset=allow_other_dataset,
                         approximate_roll=approximate_roll)
-    click.echo(f"train: done -> {out}/last.pt, log {out}/train_log.csv, plot {out}/loss.png {metrics}")
+    say(f"train: done -> {out}/last.pt, log {out}/train_log.csv, plot {out}/loss.png {metrics}")
 
 
 @main.command("evaluate")
-@click.option("--manifest", required=True)
-@click.option("--split", default=("same_area/test",), show_default=True, multiple=True)
-@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--manifest", required=True, help="Prepared dataset (manifest.json path or URL).")
+@click.option("--split", default=("same_area/test",), show_default=True, multiple=True,
+              help="<protocol>/<role> to evaluate (repeatable).")
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False), help="A run's last.pt.")
 @click.option("--orientation", default=("known",), multiple=True, show_default=True,
               help="known | unknown | 20 | 30 (repeatable)")
 @click.option("--ransac", is_flag=True,
               help="Also evaluate with RANSAC (100 x 256 pairs; inliers within model.ransac_threshold_m).")
-@click.option("--config", "config_path", default=None)
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
+@click.option("--config", "config_path", default=None, help="Training YAML (default configs/train/vigor.yaml).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a training config key.")
 @click.option("--out-csv", default=None,
               help="split,orientation,ransac,solver,roll,n,loc_fg2_mean_m (FG2's |t_hat - t|),loc_fg2_median_m,"
                    "loc_mean_m (the camera's |c_hat - c|),...")
@@ -434,10 +461,10 @@ def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, 
 
     cfg = train_config(config_path, online_backbone(overrides, dinov2_path))
     rows = evaluate_protocols(manifest, split, checkpoint, orientation, ransac, cfg, out_dir, approximate_roll)
-    click.echo(format_results(rows))
+    say(format_results(rows))
     if out_csv:
         write_results_csv(out_csv, rows)
-        click.echo(f"csv: {out_csv}")
+        say(f"csv: {out_csv}")
 
 
 def entry() -> None:
@@ -464,14 +491,18 @@ def entry() -> None:
     except UserError as err:  # bad input or settings: the message says what and where, no traceback
         click.echo(f"Error: {err}", err=True)
         code = 1
-    except click.Abort:
+    except (click.Abort, KeyboardInterrupt):
         click.echo("Aborted!", err=True)
-        code = 1
+        code = 130
     except SystemExit as err:
         code = err.code if isinstance(err.code, int) else (0 if err.code is None else 1)
-    except BaseException:  # noqa: BLE001 - a bug: show it, fail
-        traceback.print_exc()
-        code = 1
+    except BaseException as err:  # noqa: BLE001 - a bug: say so, fail
+        if verbosity() > 0:
+            traceback.print_exc()
+        first = (str(err).splitlines() or [""])[0][:200]
+        click.echo(f"Error: internal error, a bug ({type(err).__name__}: {first}); please report it with "
+                   "the output of the same command run with -v", err=True)
+        code = INTERNAL_ERROR
     finally:
         sys.stdout.flush()
         sys.stderr.flush()

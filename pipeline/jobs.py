@@ -151,7 +151,9 @@ def dask_client(workers: int, scheduler: str | None):
     """A client for ``scheduler`` or for a new LocalCluster of ``workers`` processes."""
     from dask.distributed import Client, LocalCluster
 
-    logging.getLogger("distributed").setLevel(logging.ERROR)
+    dask_logs = logging.getLogger("distributed")
+    if dask_logs.level == logging.NOTSET:  # unless the caller (the CLI's -v) chose a level: errors only
+        dask_logs.setLevel(logging.ERROR)
     if scheduler:
         with Client(scheduler, timeout="30s") as client:
             client.run(warm_worker)
@@ -159,7 +161,7 @@ def dask_client(workers: int, scheduler: str | None):
         return
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address="127.0.0.1:0" if _has_bokeh() else None,  # never every interface
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+                      silence_logs=dask_logs.level) as cluster, Client(cluster) as client:
         client.run(warm_worker)
         yield client
 

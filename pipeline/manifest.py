@@ -8,7 +8,7 @@ from collections import Counter
 
 import jsonschema
 
-import pipeline
+from pipeline.provenance import code_version
 from pipeline.records import SPLIT_NAMES
 from pipeline.remote import NotRegularFileError, RemoteReadError, check_relative_url, read_url
 from pipeline.resources import SCHEMA_PATH
@@ -109,7 +109,7 @@ def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], 
     config = {**config, **{stage: ms[0]["section"] for stage, ms in stage_markers.items()}}  # what made each stage
     return {
         "format": FORMAT, "dataset": config["dataset"], "config": config, "config_hash": chash,
-        "code_version": pipeline.__version__, "source": source, "fields": fields,
+        "code_version": code_version(), "source": source, "fields": fields,
         "stages": ["images", *stage_markers], "shards": entries, "splits": splits,
         "counts": {**counts, "by_reason": by_reason},
         "bytes_per_sample": bytes_per_sample(markers, stage_markers, counts["written"]),

@@ -39,7 +39,10 @@ def format_summary(result, dataset: str) -> str:
         lines.append("  split files missing (--allow-partial): " + "; ".join(lacking))
     if result.manifest_path:
         lines.append(f"  manifest: {result.manifest_path}")
-    else:
-        lines.append(f"  NO MANIFEST: error rate {result.info['error_rate']:.1%} is above "
-                     "max_error_rate; see quarantine.parquet")
     return "\n".join(lines)
+
+
+def no_manifest_line(result) -> str:
+    """The one-line error of a job whose quarantine rate is over ``max_error_rate``."""
+    return (f"NO MANIFEST: error rate {result.info['error_rate']:.1%} is above max_error_rate; "
+            "see quarantine.parquet")

@@ -172,7 +172,9 @@ def test_max_error_rate_fails_the_job_without_a_manifest(corrupted, tmp_path):
            "--set", "pano.height=128", "--set", "pano.width=256", "--set", "sat.size=128"]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert run.returncode == 1
-    assert "NO MANIFEST" in run.stdout and "truncated_file" in run.stdout
+    assert "truncated_file" in run.stdout  # the summary's quarantine reasons
+    errors = run.stderr.strip().splitlines()
+    assert len(errors) == 1 and errors[0].startswith("Error: NO MANIFEST: error rate") and str(out) in errors[0]
     assert not (out / "manifest.json").exists()
     assert (out / "quarantine.parquet").exists()
 

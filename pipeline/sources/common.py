@@ -103,6 +103,20 @@ def check_lat_lon(lat: str, lon: str) -> None:
     finite_values([lon], "longitude", 180.0)
 
 
+def parent_hint(base: str, cities: tuple[str, ...], label_folders: tuple[str, ...]) -> str:
+    """``; ... the dataset root is <parent>`` when ``base`` is a city folder or the label folder, or a
+    folder up to two levels inside one (the outermost such folder decides)."""
+    parts = base.rstrip("/").split("/")
+    depths = [d for d in (3, 2, 1) if len(parts) > d and parts[-d] in (*cities, *label_folders)]
+    if not depths:
+        return ""
+    depth = depths[0]
+    name = parts[-depth]
+    what = "the label folder" if name in label_folders else f"the city folder {name!r}"
+    root = "/".join(parts[:-depth]) or "/"
+    return f"; {base} is {what if depth == 1 else 'inside ' + what}: the dataset root is {root}"
+
+
 def join(base: str, *parts: str) -> str:
     """An fsspec path below ``base``."""
     return "/".join([base.rstrip("/"), *parts])

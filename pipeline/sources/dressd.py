@@ -61,7 +61,8 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
     if not fs.isdir(common.join(base, SPLIT_DIR)):
         raise common.LayoutError(f"{root}: no DReSS-D split folder. Expected {SPLIT_DIR}/<City>/ holding "
                           f"{', '.join(v + '.txt' for v in SPLIT_FILES.values())}, and <City>/panorama/, "
-                          "<City>/depth/North/, <City>/sat_img/<panoid>/ beside it")
+                          "<City>/depth/North/, <City>/sat_img/<panoid>/ beside it"
+                          f"{common.parent_hint(str(root), CITIES, (SPLIT_DIR,))}")
     samples, quarantine, inputs, accepted = [], [], 0, set()
     scan = common.LabelScan(root, CROSS_AREA_TRAIN, CROSS_AREA_TEST)
     for city in CITIES:

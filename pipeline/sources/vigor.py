@@ -20,6 +20,7 @@ from pipeline.sources.common import (
     finite_values,
     join,
     missing_file,
+    parent_hint,
     protocol_roles,
     read_label_text,
 )
@@ -55,7 +56,7 @@ def label_folder(fs, base: str, labels: str) -> str:
         raise LayoutError(
             f"{base}: no VIGOR label folder. Expected splits__corrected/<City>/ or splits/<City>/ "
             f"holding {', '.join(v + '.txt' for v in LABEL_FILES.values())}, and <City>/panorama/, "
-            "<City>/satellite/ beside them")
+            f"<City>/satellite/ beside them{parent_hint(base, CITIES, tuple(LABEL_FOLDERS.values()))}")
     folder = labels if "://" in labels or labels.startswith("/") else join(base, labels)
     if not fs.isdir(folder):
         raise LayoutError(f"{folder}: label folder not found")
