@@ -343,7 +343,7 @@ def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -
     scores, info = evaluate(manifest, matches, dense, n_values)
     say(format_table(scores, info))
     if out_csv:
-        write_csv(out_csv, scores)
+        write_csv(out_csv, scores, info)
         say(f"csv: {out_csv}")
 
 

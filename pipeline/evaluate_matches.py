@@ -10,7 +10,8 @@ import numpy as np
 
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.members import decode_member, read_npz
-from pipeline.remote import read_parquet, read_url
+from pipeline.provenance import provenance
+from pipeline.remote import file_digest, read_parquet, read_url
 from pipeline.shards import iter_samples
 from pipeline.stages.cvfm import decode_field
 from viewbridge.errors import UserError
@@ -78,6 +79,7 @@ def evaluate(source: str | Dataset, matches: tuple[str, ...] = (), dense: tuple[
     """Scores of each labelled prediction file (``LABEL=PATH`` or ``PATH``), sparse and dense."""
     pairs, dataset = load_fields(source)
     info = {"pairs": len(pairs), "gsd": dataset.manifest["config"]["sat"]["gsd"], "unknown_keys": {},
+            "dataset": dataset.url, "dataset_sha256": dataset.sha256, "sources": {},
             "pairs_without_predictions": {}}
 
     def load(spec: str, loader) -> tuple[str, str, dict]:
@@ -85,6 +87,7 @@ def evaluate(source: str | Dataset, matches: tuple[str, ...] = (), dense: tuple[
         predicted = loader(path)
         info["unknown_keys"][label] = sorted(set(predicted) - set(pairs))
         info["pairs_without_predictions"][label] = len(set(pairs) - set(predicted))
+        info["sources"][label] = path
         return label, path, predicted
 
     scores = []
@@ -120,11 +123,16 @@ def format_table(scores: list[MatchScore], info: dict) -> str:
     return "\n".join(lines)
 
 
-def write_csv(path: str, scores: list[MatchScore]) -> None:
-    fields = ["method", "n_matches", "pct_5px", "pct_10px", "pct_15px", "valid", "recall_15px", "predictions"]
+def write_csv(path: str, scores: list[MatchScore], info: dict) -> None:
+    """The table's rows, each with what made it: the predictions file's sha256 (``--matches`` /
+    ``--dense``), the CVFM dataset's manifest and sha256, the code version and the command line."""
+    fields = ["method", "n_matches", "pct_5px", "pct_10px", "pct_15px", "valid", "recall_15px", "predictions",
+              "predictions_sha256", "dataset", "dataset_sha256", "code_version", "command"]
+    made_by = {**provenance(), "dataset": info["dataset"], "dataset_sha256": info["dataset_sha256"]}
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         for s in scores:
-            writer.writerow({k: ("" if v is None else round(v, 4) if isinstance(v, float) else v)
-                             for k, v in s.row().items()})
+            row = {k: ("" if v is None else round(v, 4) if isinstance(v, float) else v) for k, v in s.row().items()}
+            source = info["sources"].get(s.method)
+            writer.writerow({**row, **made_by, "predictions_sha256": file_digest(source)[1] if source else ""})

@@ -69,3 +69,12 @@ def code_version() -> str:
 def command_line() -> str:
     """The command that is running, as a shell would take it."""
     return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
+
+
+def provenance(**files: str) -> dict[str, str]:
+    """Columns naming what made a result: ``<name>_sha256`` of each file given, the code version and
+    the command line."""
+    from pipeline.remote import file_digest
+
+    return {**{f"{name}_sha256": file_digest(path)[1] for name, path in files.items()},
+            "code_version": code_version(), "command": command_line()}

@@ -16,6 +16,7 @@ from pipeline.allocator import keep_freed_memory
 from pipeline.config import load_config
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.model_stages import stream_fields
+from pipeline.provenance import code_version, command_line, provenance
 from pipeline.stream import StreamError, dist_info, open_stream
 from viewbridge.evaluate import evaluate_loader, summarize
 from viewbridge.model.config import ModelConfig
@@ -117,7 +118,8 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print, all
     val = model_inputs(dataset, val_split, cfg, False, fields) if val_split not in (split, "none") else None
     return train(tc, loader, out, val, log=log, dataset={"url": manifest_url, "sha256": dataset.sha256},
                  allow_other_dataset=allow_other_dataset,
-                 run_config={"manifest": manifest_url, "split": split, **cfg})
+                 run_config={"manifest": manifest_url, "split": split, "code_version": code_version(),
+                             "command": command_line(), **cfg})
 
 
 def token_width(dataset: Dataset) -> int:
@@ -166,7 +168,8 @@ def run_evaluate(source: str | Dataset, split: str, checkpoint: str, orientation
 
 
 RESULT_COLUMNS = ("split", "orientation", "ransac", "solver", "roll", "n", "loc_fg2_mean_m", "loc_fg2_median_m",
-                  "loc_mean_m", "loc_median_m", "ori_mean_deg", "ori_median_deg")  # FG2's |t_hat - t|, ours |c_hat - c|
+                  "loc_mean_m", "loc_median_m", "ori_mean_deg", "ori_median_deg",  # FG2's |t_hat - t|, ours |c_hat - c|
+                  "checkpoint_sha256", "dataset", "dataset_sha256", "code_version", "command")  # what made the row
 
 
 def evaluate_protocols(source: str | Dataset, splits: tuple[str, ...], checkpoint: str, orientations: tuple[str, ...],
@@ -174,13 +177,14 @@ def evaluate_protocols(source: str | Dataset, splits: tuple[str, ...], checkpoin
     """One summary row per (split, orientation, RANSAC off / on); the first protocol's samples drawn
     into ``out_dir/samples.png``."""
     dataset = open_dataset(source)  # read once for every protocol
+    made_by = {**provenance(checkpoint=checkpoint), "dataset": dataset.url, "dataset_sha256": dataset.sha256}
     rows = []
     for split in splits:
         for orientation in orientations:
             for use_ransac in ((False, True) if ransac else (False,)):
                 summary, records = run_evaluate(dataset, split, checkpoint, orientation, use_ransac, cfg,
                                                 out_dir, approximate_roll)
-                rows.append(summary)
+                rows.append({**summary, **made_by})
                 if out_dir and len(rows) == 1:
                     plot_samples(records, dataset, f"{out_dir}/samples.png")
     return rows

@@ -1,6 +1,7 @@
 """DReSS-D layout, CVFM correspondence fields against the true geometry, and the CVFM evaluator."""
 
 import csv
+import hashlib
 import json
 import shutil
 import subprocess
@@ -198,6 +199,10 @@ def test_evaluator_perfect_shifted_and_outside_matches(cvfm, tmp_path):
     out, _ = cvfm
     rows, text = _evaluate(out, _predictions(out), tmp_path)
     assert [float(rows[0][k]) for k in ("pct_5px", "pct_10px", "pct_15px", "valid")] == [100, 100, 100, 1]
+    manifest_bytes = (out / "manifest.json").read_bytes()
+    assert rows[0]["dataset_sha256"] == hashlib.sha256(manifest_bytes).hexdigest()
+    assert rows[0]["predictions_sha256"] == hashlib.sha256((tmp_path / "preds.parquet").read_bytes()).hexdigest()
+    assert rows[0]["command"].startswith("pipeline evaluate-matches --cvfm")
     assert "N_mch" in text and "<=15px" in text
     rows, _ = _evaluate(out, _predictions(out, shift=(7.0, 0.0)), tmp_path)
     assert [float(rows[0][k]) for k in ("pct_5px", "pct_10px", "pct_15px")] == [0, 100, 100]

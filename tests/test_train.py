@@ -1,6 +1,7 @@
 """Training from the real stream: exact resume, clear errors, the CLI's outputs."""
 
 import csv
+import hashlib
 import json
 import os
 import subprocess
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.provenance import code_version
 from pipeline.stream import StreamError, open_stream
 from pipeline.training import run_evaluate, run_train, train_config
 from tests.conftest import model_config, run_prepare
@@ -172,7 +174,15 @@ def test_cli_train_then_evaluate(featured, tmp_path):
     rows = list(csv.DictReader(open(out_csv)))
     assert len(rows) == 8 and list(rows[0]) == ["split", "orientation", "ransac", "solver", "roll", "n",
                                                 "loc_fg2_mean_m", "loc_fg2_median_m", "loc_mean_m", "loc_median_m",
-                                                "ori_mean_deg", "ori_median_deg"]
+                                                "ori_mean_deg", "ori_median_deg", "checkpoint_sha256", "dataset",
+                                                "dataset_sha256", "code_version", "command"]
+    for r in rows:  # what made each row, checkable against the files
+        assert r["checkpoint_sha256"] == hashlib.sha256(open(ckpt, "rb").read()).hexdigest()
+        assert r["dataset_sha256"] == hashlib.sha256(open(manifest, "rb").read()).hexdigest()
+        assert r["code_version"] == code_version() and r["command"].startswith("pipeline evaluate --manifest")
+    meta = load_checkpoint(ckpt)[1]
+    assert meta["run"]["code_version"] == code_version() and meta["run"]["command"].startswith("pipeline train")
+    assert meta["dataset"]["sha256"] == r["dataset_sha256"] and meta["run"]["model"]["surface"] == "accumulated"
     given = [r for r in rows if r["solver"] == "given"]  # the heading given: FG2's error is ours
     assert given and all(abs(float(r["loc_fg2_mean_m"]) - float(r["loc_mean_m"])) < 1e-4 for r in given)
     assert {(r["orientation"], r["solver"], r["roll"]) for r in rows} == {("known", "given", "none"),

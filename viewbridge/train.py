@@ -132,14 +132,15 @@ def _distributed() -> tuple[int, int]:
 
 
 def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, epoch: int, step: int, loader,
-                    generator, dataset: dict | None = None) -> None:
-    """Tensors through ``torch.save``, everything else as JSON (viewbridge.checkpoint)."""
+                    generator, dataset: dict | None = None, run: dict | None = None) -> None:
+    """Tensors through ``torch.save``, everything else as JSON (viewbridge.checkpoint); ``run``: what
+    made the run (its command, code version and resolved config)."""
     core = model.module if hasattr(model, "module") else model
     tensors = {"model": core.state_dict(), "optimizer": opt.state_dict(), "generator": generator.get_state(),
                "torch_rng": torch.get_rng_state()}
     meta = {"epoch": epoch, "step": step, "stream": loader.state_dict(), "model_config": asdict(cfg.model),
             "model_hash": cfg.model.hash(), "train_config": {k: v for k, v in asdict(cfg).items() if k != "model"},
-            "dataset": dataset or {}}
+            "dataset": dataset or {}, "run": run or {}}
     write_checkpoint(path, tensors, meta)
 
 
@@ -170,7 +171,8 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
           run_config: dict | None = None) -> dict:
     """Train (or resume from ``out_dir/last.pt``) and return the final metrics. ``dataset``: the
     manifest's ``url`` and ``sha256``, recorded in every checkpoint and checked on resume;
-    ``run_config`` is written to ``out_dir/config.json`` once the resume checks have passed."""
+    ``run_config`` is written to ``out_dir/config.json`` once the resume checks have passed, and into
+    every checkpoint (``run``)."""
     out = Path(out_dir)
     rank, world = _distributed()
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -223,15 +225,15 @@ def train(cfg: TrainConfig, loader, out_dir: str | Path, val_loader=None, device
                                                             for k in fields[2:6]]
                                            + [lr, f"{time.perf_counter() - start:.1f}"])
             if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and rank == 0:
-                save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset)
+                save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset, run_config)
             if cfg.max_steps and step >= cfg.max_steps:
                 if rank == 0:
-                    save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset)
+                    save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset, run_config)
                 return _finish(out, metrics, rank)
         epoch += 1
         loader.set_epoch(epoch)
         if rank == 0:
-            save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset)
+            save_checkpoint(ckpt_path, model, opt, cfg, epoch, step, loader, generator, dataset, run_config)
         if val_loader is not None and rank == 0:
             core = model.module if hasattr(model, "module") else model
             records = evaluate_loader(core, val_loader, device, known_orientation=cfg.known_orientation)
