@@ -14,7 +14,6 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
@@ -26,11 +25,12 @@ from pipeline.members import encode_member
 from pipeline.model_stages import model_stage, stage_names
 from pipeline.model_stages.task import build_model_shard
 from pipeline.output_guard import check_not_foreign, claim_output, output_lock
-from pipeline.records import BadInput, QuarantineRow, Sample
+from pipeline.records import BadInput, Sample
 from pipeline.remote import file_digest
 from pipeline.sample_builder import BUILDERS, quarantine_from
 from pipeline.shards import PartWriter, read_json_object, tar_bytes, write_json_atomic
 from pipeline.sources.common import check_complete
+from pipeline.tables import BASE_INDEX_COLUMNS, INDEX_TYPES, QUARANTINE_TYPES, typed_table
 
 IMAGES = "images"
 JSON_ALLOWANCE = 2048  # bytes a sample's json member is counted at when choosing its tar part
@@ -356,9 +356,8 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
         q for m in ordered for q in m["quarantine"]] + [
         q for ms in stage_ordered.values() for m in ms for q in m["quarantine"]]
     rows = [r for m in ordered for r in m["rows"] if r["key"] not in dropped]
-    write_table(out / "index.parquet", rows, manifest_mod.INDEX_COLUMNS)
-    write_table(out / "quarantine.parquet", quarantine,
-                [*QuarantineRow.__dataclass_fields__, "stage"])
+    write_table(out / "index.parquet", rows, INDEX_TYPES, BASE_INDEX_COLUMNS)
+    write_table(out / "quarantine.parquet", quarantine, QUARANTINE_TYPES, QUARANTINE_TYPES)
     counts = {"input": source_index.inputs, "written": len(rows), "quarantined": len(quarantine)}
     by_reason = dict(sorted(Counter(q["reason"] for q in quarantine).items()))
     manifest_file = None
@@ -376,10 +375,7 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
                           "storage": manifest_mod.storage(ordered, stage_ordered, counts["written"])})
 
 
-def write_table(path: Path, rows: list[dict], columns: list[str]) -> None:
-    """Parquet with at least ``columns`` (typed from the rows; empty tables keep the columns)."""
-    if rows:
-        table = pa.Table.from_pylist(rows)
-    else:
-        table = pa.table({c: pa.array([], pa.string()) for c in columns})
+def write_table(path: Path, rows: list[dict], types: dict, empty_columns) -> None:
+    """Parquet of ``rows`` typed by ``types`` (pipeline.tables); an empty table keeps ``empty_columns``."""
+    table = typed_table(rows, types, empty_columns)
     atomic_write(path, lambda tmp: pq.write_table(table, tmp))

@@ -16,7 +16,6 @@ from viewbridge.errors import UserError
 
 FORMAT = "viewbridge-shards/1"
 MAX_MANIFEST_BYTES = 256 << 20  # read at most this much (+1) of a manifest: an endless body is refused
-INDEX_COLUMNS = ["key", "shard", "group", "city", "lat", "lon", "cam_x", "cam_y", "gsd", "yaw"]
 
 IMAGE_FIELDS = {
     "json": {"meaning": "the sample's metadata: the same fields as its index.parquet row",
