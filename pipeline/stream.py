@@ -17,6 +17,7 @@ from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -69,6 +70,8 @@ class StreamConfig:
     verify: str = "once"  # local shards: "once" (re-hash only when changed) | "always"
     headings: str = "random"  # random: drawn per (seed, epoch, key) | frozen: frozen_heading_change(key, orientation)
     dequantize: str = "cpu"  # int8 tokens: cpu (float16 batches) | device (int8 + <field>_scale; viewbridge.batch)
+    cities: tuple[str, ...] | None = None  # only the split's samples of these cities
+    keys: tuple[str, ...] | None = None  # only these samples of the split (each must be in it)
     manifest: dict | None = field(default=None, compare=False, repr=False)  # already loaded (pipeline.dataset)
 
     def __post_init__(self):
@@ -99,6 +102,7 @@ class ShardRef:
     count: int  # samples complete in every requested stage
     urls: dict[str, list[tuple[str, str, int]]]  # stage -> (url, sha256, bytes) of each tar part, in order
     skip_keys: frozenset = field(default_factory=frozenset)
+    keep_keys: frozenset | None = None  # a filtered stream: only these keys of the shard
 
 
 def yaw_limit(orientation: str) -> float:
@@ -169,7 +173,43 @@ def resolve(config: StreamConfig) -> tuple[dict, list[ShardRef], dict[str, str]]
             skip |= {k for e in parts for k in e.get("missing_keys", [])}
         count = sum(e["nsamples"] for e in entries["images"]) - len(skip)
         refs.append(ShardRef(name, count, urls, frozenset(skip)))
+    if config.cities is not None or config.keys is not None:
+        refs = filtered(config, manifest, refs)
     return manifest, refs, members
+
+
+def filtered(config: StreamConfig, manifest: dict, refs: list[ShardRef]) -> list[ShardRef]:
+    """The split's shards narrowed to ``config.cities`` and ``config.keys`` (from the index): each
+    kept shard lists its kept keys and counts them, so the order stays exact and resumable. A city
+    or key that the split does not hold is refused."""
+    index = Dataset(config.manifest_url, manifest).table("index", columns=["key", "shard", "city"]).to_pylist()
+    name_of = {e["url"]: e["name"] for e in manifest["shards"] if e["stage"] == "images"}
+    split = {ref.name for ref in refs}
+    rows = [r for r in index if name_of.get(r["shard"]) in split]
+    where = f"{config.manifest_url}: split {config.split!r}"
+    if config.cities is not None:
+        present = sorted({r["city"] for r in rows})
+        unknown = sorted(set(config.cities) - set(present))
+        if unknown:
+            raise StreamError(f"{where} has no samples of {', '.join(unknown)}; its cities: {', '.join(present)}")
+        rows = [r for r in rows if r["city"] in config.cities]
+    if config.keys is not None:
+        wanted = set(config.keys)
+        missing = sorted(wanted - {r["key"] for r in rows})
+        if missing:
+            raise StreamError(f"{where}: {len(missing)} of the {len(wanted)} keys are not among its samples"
+                              f"{' of ' + ', '.join(config.cities) if config.cities else ''} (first: "
+                              f"{', '.join(missing[:3])})")
+        rows = [r for r in rows if r["key"] in wanted]
+    kept: dict[str, set[str]] = {}
+    for r in rows:
+        kept.setdefault(name_of[r["shard"]], set()).add(r["key"])
+    out = []
+    for ref in refs:
+        keys = frozenset(kept.get(ref.name, set()) - ref.skip_keys)
+        if keys:
+            out.append(ShardRef(ref.name, len(keys), ref.urls, ref.skip_keys, keys))
+    return out
 
 
 def dist_info(rank: int | None, world: int | None) -> tuple[int, int]:
@@ -243,7 +283,7 @@ class OpenShards:
         samples = []
         for key, where in index["images"]:
             parts = {stage: keyed.get(key) for stage, keyed in by_key.items()}
-            if key in ref.skip_keys:
+            if key in ref.skip_keys or (ref.keep_keys is not None and key not in ref.keep_keys):
                 continue
             if any(v is None for v in parts.values()):
                 raise StreamError(f"{ref.name}: sample {key} is missing from a stage's shard "
@@ -564,6 +604,18 @@ class StreamLoader:
 
 
 
+def key_list(value, name: str) -> tuple[str, ...]:
+    """A filter's values: a list, a comma-separated string, or (``keys``) a file of one key per line."""
+    if isinstance(value, (str, Path)) and name == "keys" and Path(value).is_file():
+        return tuple(line.strip() for line in Path(value).read_text().splitlines() if line.strip())
+    if isinstance(value, str):
+        return tuple(v.strip() for v in value.split(",") if v.strip())
+    if isinstance(value, (list, tuple, set, frozenset)) and all(isinstance(v, str) for v in value):
+        return tuple(value)
+    raise StreamError(f"{name}={value!r}: expected a list of names, a comma-separated string"
+                      f"{' or a file of keys' if name == 'keys' else ''}")
+
+
 def open_stream(dataset: str | Dataset, split: str, *, epoch: int = 0, num_workers: int = 0,
                 rank: int | None = None, world_size: int | None = None, pin_memory: bool = False,
                 persistent_workers: bool = False, **options) -> StreamLoader:
@@ -575,8 +627,9 @@ def open_stream(dataset: str | Dataset, split: str, *, epoch: int = 0, num_worke
     ``num_workers`` DataLoader processes split the rank's batches; ``decode_threads`` decode a batch
     in threads inside each process, which avoids copying decoded images between processes (often
     the faster way to use a few cores). ``headings="frozen"`` gives every sample of an ``unknown`` /
-    ``20`` / ``30`` stream its fixed test heading (:func:`frozen_heading_change`). For a DataLoader of
-    your own, take ``open_stream(...).dataset()`` (a :class:`ShardStream`).
+    ``20`` / ``30`` stream its fixed test heading (:func:`frozen_heading_change`). ``cities=`` and
+    ``keys=`` (a list, or a file of one key per line) narrow the split, exactly and resumably. For a
+    DataLoader of your own, take ``open_stream(...).dataset()`` (a :class:`ShardStream`).
     """
     url, manifest = (dataset.url, dataset.manifest) if isinstance(dataset, Dataset) else (dataset, None)
     known = set(StreamConfig.__dataclass_fields__) - {"manifest_url", "split", "manifest"}
@@ -587,5 +640,8 @@ def open_stream(dataset: str | Dataset, split: str, *, epoch: int = 0, num_worke
         options["fields"] = tuple(options["fields"])
     if "orientation" in options:
         options["orientation"] = str(options["orientation"])
+    for name in ("cities", "keys"):
+        if options.get(name) is not None:
+            options[name] = key_list(options[name], name)
     config = StreamConfig(manifest_url=url, split=split, manifest=manifest, **options)
     return StreamLoader(config, epoch, num_workers, rank, world_size, pin_memory, persistent_workers)

@@ -39,7 +39,8 @@ def _stream(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields: tupl
              distributed: bool = False):
     """The split's stream. ``stream.batch_size`` is the batch over all ranks: a distributed
     (training) stream reads this rank's share in batches of batch_size / world size. Training
-    draws random headings; validation and evaluation (``shuffle=False``) use the frozen ones."""
+    draws random headings; validation and evaluation (``shuffle=False``) use the frozen ones.
+    ``stream.cities`` narrows every stream, ``stream.keys`` the training split only."""
     s = cfg["stream"]
     rank, world = dist_info(None, None) if distributed else (0, 1)
     if s["batch_size"] % world:
@@ -48,7 +49,8 @@ def _stream(dataset: Dataset, split: str, cfg: dict, shuffle: bool, fields: tupl
     return open_stream(dataset, split, fields=fields, batch_size=s["batch_size"] // world, shuffle=shuffle,
                        seed=cfg["train"]["seed"], num_workers=s["num_workers"],
                        orientation=str(orientation or s["orientation"]), shuffle_buffer=s["shuffle_buffer"],
-                       decode_threads=s["decode_threads"], rank=rank, world_size=world,
+                       decode_threads=s["decode_threads"], rank=rank, world_size=world, cities=s["cities"],
+                       keys=s["keys"] if shuffle else None,
                        headings="random" if shuffle else "frozen", dequantize=s["dequantize"])
 
 

@@ -63,6 +63,8 @@ stream:
   dequantize: device       # int8 features: int8 + per-token scales to the device, multiplied there | cpu
   orientation: known       # known | unknown | 20 | 30
   shuffle_buffer: 256
+  cities: null             # e.g. Seattle,Chicago: only these cities' samples (training, validation, evaluation)
+  keys: null               # a file of keys (one per line) or key1,key2: only these training samples
   val_split: auto          # <protocol>/val for a <protocol>/train split | a split name | none
 backbone:
   source: cached           # cached: the dataset's grd_dino / sat_dino tokens | online: DINOv2 on the streamed images
