@@ -467,6 +467,26 @@ def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, 
         say(f"csv: {out_csv}")
 
 
+def _verbosity_after_the_command(ctx: click.Context, param: click.Parameter, value) -> None:
+    """``-v`` / ``-q`` given after a command name (``pipeline prepare ... -v``) mean what they mean before it."""
+    if value:
+        configure(-1 if param.name == "quiet_here" else max(verbosity(), 0) + int(value))
+
+
+def _add_verbosity_options(group: click.Group) -> None:
+    for command in group.commands.values():
+        if isinstance(command, click.Group):
+            _add_verbosity_options(command)
+        command.params += [
+            click.Option(["-v", "--verbose", "verbose_here"], count=True, expose_value=False,
+                         callback=_verbosity_after_the_command, help="As `pipeline -v`: info logs; -vv debug."),
+            click.Option(["-q", "--quiet", "quiet_here"], is_flag=True, expose_value=False,
+                         callback=_verbosity_after_the_command, help="As `pipeline -q`: errors only.")]
+
+
+_add_verbosity_options(main)
+
+
 def entry() -> None:
     """The console script: run a command, then leave through ``os._exit``.
 

@@ -27,7 +27,7 @@ def configure(verbosity: int) -> None:
     root.handlers[:] = [handler]
     root.setLevel(level)
     for name in LIBRARY_LOGGERS:  # chatty below ERROR unless asked for
-        logging.getLogger(name).setLevel(level if verbosity > 0 else logging.ERROR)
+        logging.getLogger(name).setLevel(library_log_level())
     if verbosity <= 0:
         os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
         os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
@@ -35,6 +35,13 @@ def configure(verbosity: int) -> None:
 
 def verbosity() -> int:
     return _state["verbosity"]
+
+
+def library_log_level() -> int:
+    """The level for Dask's (and the model libraries') logs: ERROR unless ``-v`` asked for more.
+    Applied again after Dask is imported, since importing it sets its own levels."""
+    v = _state["verbosity"]
+    return logging.ERROR if v <= 0 else logging.INFO if v == 1 else logging.DEBUG
 
 
 def quiet() -> bool:

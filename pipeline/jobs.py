@@ -21,6 +21,7 @@ from pipeline import manifest as manifest_mod
 from pipeline import models
 from pipeline.atomic import TEMP_TAG, atomic_write
 from pipeline.config import config_hash, stage_hash
+from pipeline.console import library_log_level
 from pipeline.members import encode_member
 from pipeline.model_stages import model_stage, stage_names
 from pipeline.model_stages.task import build_model_shard
@@ -151,9 +152,8 @@ def dask_client(workers: int, scheduler: str | None):
     """A client for ``scheduler`` or for a new LocalCluster of ``workers`` processes."""
     from dask.distributed import Client, LocalCluster
 
-    dask_logs = logging.getLogger("distributed")
-    if dask_logs.level == logging.NOTSET:  # unless the caller (the CLI's -v) chose a level: errors only
-        dask_logs.setLevel(logging.ERROR)
+    level = library_log_level()  # errors only, unless -v (importing Dask set its own levels)
+    logging.getLogger("distributed").setLevel(level)
     if scheduler:
         with Client(scheduler, timeout="30s") as client:
             client.run(warm_worker)
@@ -161,7 +161,7 @@ def dask_client(workers: int, scheduler: str | None):
         return
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address="127.0.0.1:0" if _has_bokeh() else None,  # never every interface
-                      silence_logs=dask_logs.level) as cluster, Client(cluster) as client:
+                      silence_logs=level) as cluster, Client(cluster) as client:
         client.run(warm_worker)
         yield client
 

@@ -2,13 +2,15 @@
 
 The page reads the manifest and the index (never every shard): counts that reconcile, quarantine
 by reason with examples, the geometry of the crops, the stages, and a grid of sampled thumbnails
-(their shards only). Pictures are PNG files beside the page; it has no script and no external URL.
+(their shards only). Plots are inline SVG with axes and counts, thumbnails small JPEGs beside the
+page; it has no script and no external URL.
 """
 
 from __future__ import annotations
 
 import csv
 import html
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -19,9 +21,12 @@ from pipeline.atomic import write_image_atomic
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.inspect_sample import draw_cvfm, draw_panorama, draw_satellite, read_sample, stored_images
 from pipeline.output_guard import claim_output
+from pipeline.provenance import code_version
 from pipeline.sources.common import missing_split_lines
 from pipeline.stages.cvfm import decode_field
+from pipeline.svg_plots import svg_histogram
 
+BEV_EXTENT_M = 71.0  # the BEV grid the model sees about the crop centre (FG2's 41 x 41 cells)
 FULL_SIZE = {"vigor": (105214, "VIGOR's 105,214 panoramas"), "cvfm": (32509, "the paper's 32,509 CVFM pairs")}
 # Every string from a dataset is escaped; the policy forbids scripts, frames, forms and anything
 # fetched from elsewhere, in case a string ever slips through: the page shows its own pictures only.
@@ -46,31 +51,51 @@ def _table(header: list[str], rows: list[list], left: int = 1, check: str | None
     return f"<table><tr>{head}</tr>{''.join(body)}</table>"
 
 
-def _png(path: Path, image: np.ndarray) -> str:
-    write_image_atomic(path, image)
+def _jpeg(path: Path, image: np.ndarray, width: int = 640) -> str:
+    """A thumbnail as a small JPEG (at most ``width`` px wide); returns its name beside the page."""
+    if image.shape[1] > width:
+        image = cv2.resize(image, (width, round(image.shape[0] * width / image.shape[1])), interpolation=cv2.INTER_AREA)
+    write_image_atomic(path, image, (cv2.IMWRITE_JPEG_QUALITY, 85))
     return path.name
 
 
-def heat_map(x: np.ndarray, y: np.ndarray, size: float, px: int = 240) -> np.ndarray:
-    """Where cameras fall in the crops: a 2-D histogram over the crop, bright = many."""
-    counts, _, _ = np.histogram2d(y, x, bins=48, range=[[0, size], [0, size]])
-    img = (255 * np.log1p(counts) / max(np.log1p(counts).max(), 1e-9)).astype(np.uint8)
-    img = cv2.applyColorMap(cv2.resize(img, (px, px), interpolation=cv2.INTER_NEAREST), cv2.COLORMAP_INFERNO)
-    cv2.drawMarker(img, (px // 2, px // 2), (255, 255, 255), cv2.MARKER_CROSS, 12, 1)
-    return img
+def _figure(svg: str, caption: str) -> str:
+    return f"<figure>{svg}<figcaption>{html.escape(caption)}</figcaption></figure>"
 
 
-def histogram(values: np.ndarray, lo: float, hi: float, label: str, w: int = 360, h: int = 160) -> np.ndarray:
-    img = np.full((h, w, 3), 255, np.uint8)
-    counts, _ = np.histogram(values, bins=36, range=(lo, hi))
-    top = max(int(counts.max()), 1)
-    bar = (w - 20) / len(counts)
-    for i, c in enumerate(counts):
-        y = int((h - 40) * c / top)
-        cv2.rectangle(img, (int(10 + i * bar), h - 25 - y), (int(10 + (i + 1) * bar) - 1, h - 25), (180, 110, 30), -1)
-    cv2.putText(img, f"{label}: {lo:g} .. {hi:g}", (10, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1,
-                cv2.LINE_AA)
-    return img
+def _settings(manifest: dict) -> str:
+    """What made the dataset, as a researcher states it in a paper: sizes, labels, splits, shards."""
+    c, source = manifest["config"], manifest["source"]
+    pano, sat = c.get("pano", {}), c.get("sat", {})
+    rows = [["stored panorama", f"{pano.get('height')} x {pano.get('width')} px, JPEG q{pano.get('jpeg_quality')}"],
+            ["stored satellite crop", f"{sat.get('size')} px at {sat.get('gsd')} m/px "
+             f"({sat.get('size', 0) * sat.get('gsd', 0):.1f} m), {sat.get('codec')}, fit {sat.get('fit', 'gsd')}, "
+             f"fill {sat.get('fill', 'pad')}"],
+            ["labels", f"{source.get('label_folder')} (fingerprint {str(source.get('split_fingerprint'))[:12]})"],
+            ["semi-positives", str(c.get("semi_positives", "-"))],
+            ["validation", f"{c.get('val_fraction')} of each protocol's training panoramas, "
+                           f"seed {c.get('split_seed')}"],
+            ["shards", f"at most {c.get('shard_size')} samples and about {c.get('shard_bytes', 0) / 2**20:.0f} MiB per "
+                       "tar part"],
+            ["max error rate", str(c.get("max_error_rate"))]]
+    if "split_shift_px" in sat:
+        rows.append(["split shift", f"{sat['split_shift_px']} tile px (Slice-Loc)"])
+    return "<h2>Settings</h2>" + _table(["setting", "value"], rows, left=2, check="setting")
+
+
+def _audit_plots(audit_dir: Path) -> str:
+    """Per city: the label audit's disagreements in pixels (audit.parquet), 2 px marked."""
+    import pyarrow.parquet as pq
+
+    path = audit_dir / "audit.parquet"
+    rows = pq.read_table(path).to_pylist() if path.is_file() else []
+    figures = []
+    for city in sorted({r["city"] for r in rows if "diff_px" in r}):
+        diffs = [r["diff_px"] for r in rows if r["city"] == city]
+        figures.append(_figure(svg_histogram(diffs, 0, max(4.0, float(np.percentile(diffs, 99))), "label vs derived "
+                                             "camera pixel (px)", city, marks=((2.0, "2 px"),), check=f"audit-{city}"),
+                               f"{city}: label deltas against the deltas derived from the coordinates"))
+    return f'<div class="grid">{"".join(figures)}</div>' if figures else ""
 
 
 def _thumbnail(dataset: Dataset, row: dict) -> np.ndarray:
@@ -104,8 +129,9 @@ def build_report(source: str | Dataset, out: str | Path, audit_dir: str | None =
     counts = manifest["counts"]
     parts = [f"<h1>{html.escape(manifest['dataset'])} dataset report</h1>",
              f"<p>{html.escape(manifest_url)}<br>format {html.escape(manifest['format'])}, config "
-             f"{manifest['config_hash'][:12]}, code {html.escape(str(manifest.get('code_version')))}, labels "
-             f"{html.escape(str(manifest['source'].get('label_folder')))}</p>"]
+             f"{manifest['config_hash'][:12]}; dataset made by code {html.escape(str(manifest.get('code_version')))}"
+             f"; this page built {time.strftime('%Y-%m-%d %H:%M %Z')} by code {html.escape(code_version())}</p>",
+             _settings(manifest)]
     reconciled = (counts["input"] == counts["written"] + counts["quarantined"] and len(index) == counts["written"]
                   and len(quarantine) == counts["quarantined"])
     parts.append("<h2>Counts</h2>" + _table(
@@ -115,6 +141,10 @@ def build_report(source: str | Dataset, out: str | Path, audit_dir: str | None =
     verdict = ("counts reconcile: input = written + quarantined, and the tables agree" if reconciled
                else "counts do not reconcile")
     parts.append(f'<p class="{"ok" if reconciled else "bad"}" data-check="reconciled">{verdict}</p>')
+    if full := FULL_SIZE.get(manifest["dataset"]):
+        panoramas = len({r["key"] for r in index if r.get("sat_index", 0) == 0})
+        parts.append(f'<p data-check="full">{panoramas:,} panoramas written: {100 * panoramas / full[0]:.2f} % of '
+                     f"{html.escape(full[1])}</p>")
     if lacking := missing_split_lines(manifest["source"]):
         parts.append('<p class="bad" data-check="partial">Partial download (--allow-partial): split files '
                      f"missing: {html.escape('; '.join(lacking))}</p>")
@@ -142,11 +172,12 @@ def build_report(source: str | Dataset, out: str | Path, audit_dir: str | None =
         parts.append("<h2>Label audit</h2>" + _table(
             ["city", "split file", "kind", "count", "median px", "p99 px", "max px", "> 2 px"],
             [[a["city"], a["split_file"], a["kind"], a["count"], f"{float(a['median_px']):.2f}",
-              f"{float(a['p99_px']):.2f}", f"{float(a['max_px']):.2f}", a["above_2px"]] for a in audit], left=3))
+              f"{float(a['p99_px']):.2f}", f"{float(a['max_px']):.2f}", a["above_2px"]] for a in audit], left=3)
+            + _audit_plots(Path(audit_dir)))
     step = max(len(index) // max(thumbnails, 1), 1)
     figures = []
     for r in index[::step][:thumbnails]:
-        name = _png(out / f"thumb_{len(figures)}.png", _thumbnail(dataset, r))
+        name = _jpeg(out / f"thumb_{len(figures)}.jpg", _thumbnail(dataset, r))
         figures.append(f'<figure><img src="{name}" alt="{html.escape(r["key"])}"><figcaption>{html.escape(r["key"])} '
                        f'({html.escape(r["city"])}, yaw {r["yaw"]:.1f} deg)</figcaption></figure>')
     parts.append("<h2>Samples</h2><p>panorama with north (red line), crop with camera and heading (red), the "
@@ -170,21 +201,37 @@ def _geometry(index: list[dict], out: Path) -> str:
         rows.append([city, len(rs), f"{np.median([r['gsd'] for r in rs]):.3f}",
                      f"{np.median([r['src_gsd'] for r in rs]):.4f}", f"{np.mean(valid):.3f}", f"{min(valid):.3f}"])
     size = float(index[0]["sat_size"])
-    heat = _png(out / "cameras.png", heat_map(np.array([r["cam_x"] for r in index]),
-                                                np.array([r["cam_y"] for r in index]), size))
-    yaw = _png(out / "yaw.png", histogram(np.array([r["yaw"] for r in index]), -180, 180, "yaw (deg)"))
-    pictures = [f'<figure><img src="{heat}" alt="cameras"><figcaption>where cameras fall in the crops '
-                f'(cross: crop centre)</figcaption></figure>',
-                f'<figure><img src="{yaw}" alt="yaw"><figcaption>heading of the stored panoramas</figcaption></figure>']
+    east = [(r["cam_x"] - size / 2) * r["gsd"] for r in index]
+    north = [(size / 2 - r["cam_y"]) * r["gsd"] for r in index]
+    reach = max(max(abs(v) for v in east + north), BEV_EXTENT_M / 2) * 1.1
+    bev = ((-BEV_EXTENT_M / 2, "BEV grid"), (BEV_EXTENT_M / 2, ""))
+    pictures = [
+        _figure(svg_histogram(east, -reach, reach, "camera east of the crop centre (m)", "camera offset, east",
+                              marks=bev, check="east"), f"dashed: the {BEV_EXTENT_M:g} m BEV grid's edges"),
+        _figure(svg_histogram(north, -reach, reach, "camera north of the crop centre (m)", "camera offset, north",
+                              marks=bev, check="north"), f"dashed: the {BEV_EXTENT_M:g} m BEV grid's edges"),
+        _figure(svg_histogram([r["yaw"] for r in index], -180, 180, "heading of the stored panorama (deg)", "yaw",
+                              check="yaw"), "0: north at the centre column")]
     if "camera_height_m" in index[0]:
-        heights = np.array([r["camera_height_m"] for r in index], float)
-        pictures.append(f'<figure><img src="{_png(out / "height.png", histogram(heights, 0, 5, "camera height (m)"))}" '
-                        'alt="camera height"><figcaption>camera heights</figcaption></figure>')
+        pictures.append(_figure(svg_histogram([r["camera_height_m"] for r in index], 0, 5, "camera height (m)",
+                                              "camera height", check="height"), "from the panorama names"))
     else:
         pictures.append("<p>camera heights: not recorded in this layout</p>")
     return ("<h2>Geometry</h2>" + _table(["city", "samples", "crop GSD m/px", "source GSD m/px", "real imagery mean",
-                                          "valid share min"], rows)
+                                          "real imagery min"], rows)
             + '<div class="grid">' + "".join(pictures) + "</div>")
+
+
+def model_identity(spec: dict, config: dict) -> str:
+    """What a model stage's field is, as a reader compares runs: width, input size, dtype, anchor."""
+    if spec["stage"] == "dinov2":
+        size = spec.get("input_size") or ["?", "?"]
+        return f"DINOv2, {spec.get('channels', '?')}-d, input {size[0]} x {size[1]}, {spec.get('dtype')}"
+    if spec["stage"] == "height":
+        h = config.get("height", {})
+        return (f"Depth Anything V2, {h.get('size')} px map, ground anchored at {h.get('anchor_m')} m, "
+                f"{h.get('scale_rule')} scale, {h.get('layers')} layers over [{h.get('z_min')}, {h.get('z_max')}] m")
+    return "-"
 
 
 def _stages(manifest: dict) -> str:
@@ -193,10 +240,11 @@ def _stages(manifest: dict) -> str:
     rows = []
     for member, spec in sorted(manifest["fields"].items()):
         fidelity = spec.get("fidelity", {}).get("mean_cosine_to_fp32")
-        rows.append([member, spec["stage"], str(spec.get("model") or "-"), str(spec.get("weights_sha256") or "-")[:12],
+        rows.append([member, spec["stage"], model_identity(spec, manifest["config"]),
+                     str(spec.get("weights_sha256") or "-")[:12],
                      f"{fidelity:.5f}" if fidelity is not None else "-", f"{per_sample.get(member, 0) / 1e3:.1f}"])
     full = FULL_SIZE.get(manifest["dataset"])
     estimate = (f"<p>about {total / 1e3:.0f} kB per sample: {total * full[0] / 1e9:.1f} GB for {full[1]}</p>"
                 if full and total else "")
     return "<h2>Stages</h2><p>" + html.escape(", ".join(manifest["stages"])) + "</p>" + _table(
-        ["member", "stage", "model", "weights sha256", "cosine to fp32", "kB / sample"], rows, left=4) + estimate
+        ["member", "stage", "model", "weights sha256", "cosine to fp32", "kB / sample"], rows, left=3) + estimate

@@ -89,8 +89,19 @@ def test_report_renders_in_a_browser_with_the_index_counts(which, featured_datas
     assert {c: int(n) for c, n in per_city.items()} == {c: sum(r["city"] == c for r in index)
                                                          for c in {r["city"] for r in index}}
     assert "counts reconcile" in dom and dom.count("<figure><img") >= 4
+    text = page.read_text()
+    assert "<script" not in text.lower() and "http://" not in text and "https://" not in text
+    for section in ("Settings", "Counts", "Quarantined inputs", "Geometry", "Stages", "Samples"):
+        assert f"<h2>{section}</h2>" in dom, section
+    plot = re.search(r'<svg[^>]*data-check="plot-east".*?</svg>', dom, re.S).group(0)
+    assert f"(n = {len(index)}" in plot and ">count</text>" in plot and "camera east of the crop centre (m)" in plot
+    assert "BEV grid" in plot and re.search(r">-?\d+</text>", plot)  # tick labels on the axes
+    thumbs = sorted(out.glob("thumb_*.jpg"))
+    assert thumbs and all(t.stat().st_size < 150_000 for t in thumbs)
     if which == "vigor":
         assert "Label audit" in dom and "semi-positive" in dom
+        assert 'data-check="plot-audit-' in dom and "DINOv2, " in dom and "ground anchored at -3.0 m" in dom
+        assert re.search(r"panoramas written: [\d.]+ % of VIGOR's 105,214 panoramas", dom)
 
 
 def test_report_and_audit_over_http(featured_dataset, vigor_world, tmp_path):
