@@ -144,7 +144,9 @@ def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str |
         return
 
     def show_dashboard(client) -> None:
-        link = getattr(client, "dashboard_link", None)
+        import importlib.util
+
+        link = getattr(client, "dashboard_link", None) if importlib.util.find_spec("bokeh") else None
         say(f"dask: {client.scheduler.address} "
                    f"dashboard: {link if link else 'unavailable (pip install bokeh)'}", err=True)
 

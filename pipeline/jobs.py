@@ -160,7 +160,7 @@ def dask_client(workers: int, scheduler: str | None):
             yield client
         return
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address="127.0.0.1:0" if _has_bokeh() else None,  # never every interface
+                      dashboard_address="127.0.0.1:0",  # a free loopback port: not every interface, not 8787
                       silence_logs=level) as cluster, Client(cluster) as client:
         client.run(warm_worker)
         yield client
@@ -169,14 +169,6 @@ def dask_client(workers: int, scheduler: str | None):
 def warm_worker() -> None:
     """Import the tasks' modules once per worker, before any task is timed or run."""
     import pipeline.jobs  # noqa: F401  (the task functions: torch, OpenCV, fsspec, the stages)
-
-
-def _has_bokeh() -> bool:
-    try:
-        import bokeh  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 def run_tasks(client, plans: list[ShardPlan], config: dict, out: Path, chash: str,

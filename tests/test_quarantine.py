@@ -173,8 +173,10 @@ def test_max_error_rate_fails_the_job_without_a_manifest(corrupted, tmp_path):
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert run.returncode == 1
     assert "truncated_file" in run.stdout  # the summary's quarantine reasons
-    errors = run.stderr.strip().splitlines()
-    assert len(errors) == 1 and errors[0].startswith("Error: NO MANIFEST: error rate") and str(out) in errors[0]
+    lines = run.stderr.strip().splitlines()  # the cluster's address, then the one error line
+    errors = [line for line in lines if line.startswith("Error")]
+    assert errors == lines[-1:] and errors[0].startswith("Error: NO MANIFEST: error rate") and str(out) in errors[0]
+    assert not [line for line in lines if "Warning" in line or "INFO" in line]
     assert not (out / "manifest.json").exists()
     assert (out / "quarantine.parquet").exists()
 
