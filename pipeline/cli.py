@@ -251,8 +251,8 @@ def verify(manifest: str, no_decode: bool) -> None:
     from pipeline.verify import verify as run_verify
 
     report = run_verify(manifest, decode=not no_decode, progress=progress())
-    say(f"verify: {report.shards} shards, {report.samples} samples, "
-               f"{report.bytes / 1e6:.1f} MB")
+    stages = ", ".join(f"{stage} {n}" for stage, n in report.stages.items())
+    say(f"verify: {report.samples} samples ({stages}), {report.shards} tar files, {report.bytes / 1e6:.1f} MB")
     if not report.ok:
         say(f"FAILED: {len(report.problems)} problem(s); first: {report.problems[0]}", err=True)
         for p in report.problems[1:10]:

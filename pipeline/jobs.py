@@ -363,6 +363,7 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
                          sum(m["bytes"] for m in ordered), seconds, ready - started, len(todo),
                          len(plans) - len(todo),
                          {**source_index.info, "error_rate": rate, "processed_samples": processed,
+                          "stage_bytes": sum(m["bytes"] for ms in stage_ordered.values() for m in ms),
                           "stages": [IMAGES, *stage_ordered], "stale_stages": stale,
                           "storage": manifest_mod.storage(ordered, stage_ordered, counts["written"])})
 

@@ -7,14 +7,16 @@ from pipeline.sources.common import missing_split_lines
 
 def format_summary(result, dataset: str) -> str:
     c = result.counts
-    rate = result.info.get("processed_samples", 0) / max(result.seconds, 1e-9)
+    processed = result.info.get("processed_samples", 0)
+    rate = f"{processed / max(result.seconds, 1e-9):.1f} samples/s" if processed else "no images rebuilt"
     lines = [
         f"prepare {dataset}: {c['written']} written, {c['quarantined']} quarantined, "
         f"{c['input']} input",
         f"  shards: {result.shards_done} built, {result.shards_kept} kept from an earlier run",
-        f"  bytes:  {result.bytes_written / 1e6:.1f} MB in shards",
-        f"  time:   {result.seconds:.1f} s processing ({rate:.1f} samples/s) "
-        f"+ {result.startup_seconds:.1f} s cluster start-up",
+        f"  bytes:  {result.bytes_written / 1e6:.1f} MB in images-stage shards"
+        + (f", {stage_bytes / 1e6:.1f} MB in model-stage shards" if (stage_bytes := result.info.get("stage_bytes"))
+           else ""),
+        f"  time:   {result.seconds:.1f} s processing ({rate}) + {result.startup_seconds:.1f} s cluster start-up",
     ]
     if result.by_reason:
         lines.append("  quarantined by reason:")

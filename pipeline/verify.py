@@ -18,9 +18,10 @@ from viewbridge.errors import UserError
 
 @dataclass
 class VerifyReport:
-    shards: int = 0
-    samples: int = 0
+    shards: int = 0  # tar files (every part of every stage)
+    samples: int = 0  # distinct samples (the images stage's), not sample copies across stages
     bytes: int = 0
+    stages: dict[str, int] = field(default_factory=dict)  # stage -> samples it holds
     problems: list[str] = field(default_factory=list)
 
     @property
@@ -138,7 +139,7 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
     for shard in tqdm(manifest["shards"], desc="verify", unit="shard", disable=not progress):
         keys, problem = check_shard(dataset, shard, decode)
         report.shards += 1
-        report.samples += len(keys)
+        report.samples += len(keys) if shard["stage"] == "images" else 0
         report.bytes += shard["bytes"]
         per_stage[shard["stage"]] = per_stage.get(shard["stage"], 0) + shard["nsamples"]
         where = found.setdefault(shard["stage"], {})
@@ -146,6 +147,7 @@ def verify(source: str | Dataset, decode: bool = True, progress: bool = False) -
             where.setdefault(key, []).append(shard["url"])
         if problem:
             report.problems.append(problem)
+    report.stages = per_stage
     for stage, n in per_stage.items():
         if n != counts["written"]:
             report.problems.append(f"{manifest_url}: stage {stage} holds {n} samples, "

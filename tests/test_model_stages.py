@@ -218,6 +218,11 @@ def test_a_stage_added_later_keeps_the_first_ones_facts_and_bytes(vigor_world, t
     assert {f["stage"] for f in after["fields"].values()} == set(STAGES)
     report = verify(str(out / "manifest.json"))
     assert report.ok, report.problems
+    written = after["counts"]["written"]  # distinct samples, each stage holding all of them
+    assert report.samples == written and report.stages == dict.fromkeys(after["stages"], written)
+    run = subprocess.run([str(Path(sys.executable).parent / "pipeline"), "verify", str(out / "manifest.json")],
+                         capture_output=True, text=True)
+    assert f"verify: {written} samples (images {written}, " in run.stdout
 
 
 def test_a_byte_cap_cuts_every_stage_into_parts_near_it(vigor_world, tiny_models, tmp_path):
