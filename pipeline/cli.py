@@ -86,7 +86,7 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--workers", default=2, show_default=True, help="LocalCluster worker processes.")
 @click.option("--scheduler", default=None, help="Use an existing Dask cluster (tcp://host:8786).")
-@click.option("--config", "config_path", default=None, help="YAML config (default configs/<dataset>.yaml).")
+@click.option("--config", "config_path", default=None, help="A YAML file or a shipped config by name (e.g. vigor-fg2) [default: configs/<dataset>.yaml].")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a config key, e.g. --set pano.height=256 (repeatable).")
 @click.option("--labels", default=None, help="Label folder: auto | corrected | original | <folder>.")
@@ -409,7 +409,7 @@ def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tupl
 @click.option("--manifest", required=True, help="Prepared dataset with cached DINOv2 features.")
 @click.option("--split", default="same_area/train", show_default=True,
               help="<protocol>/<role> of the manifest: same_area or cross_area, train / val / test.")
-@click.option("--config", "config_path", default=None, help="Training YAML (default configs/train/vigor.yaml).")
+@click.option("--config", "config_path", default=None, help="Training config: a YAML file or a shipped name (tiny, quick, wide; default train/vigor).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="e.g. --set train.epochs=5")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder (resumes from last.pt).")
 @click.option("--dinov2", "dinov2_path", default=None,
@@ -444,7 +444,7 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant
               help="known | unknown | 20 | 30 (repeatable)")
 @click.option("--ransac", is_flag=True,
               help="Also evaluate with RANSAC (100 x 256 pairs; inliers within model.ransac_threshold_m).")
-@click.option("--config", "config_path", default=None, help="Training YAML (default configs/train/vigor.yaml).")
+@click.option("--config", "config_path", default=None, help="Training config: a YAML file or a shipped name (tiny, quick, wide; default train/vigor).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a training config key.")
 @click.option("--out-csv", default=None,
               help="split,orientation,ransac,solver,roll,n,loc_fg2_mean_m (FG2's |t_hat - t|),loc_fg2_median_m,"

@@ -20,7 +20,9 @@ def load_config(dataset: str, path: str | None = None, overrides: tuple[str, ...
     schema: pipeline.config_schema): unknown keys, wrong types and values out of range are refused
     with the file or the ``--set`` at fault named."""
     default = _read(CONFIG_DIR / f"{dataset}.yaml")
-    config = _read(Path(path)) if path else copy.deepcopy(default)
+    if path:
+        path = config_file(path, str(Path(dataset).parent))
+    config = _read(path) if path else copy.deepcopy(default)
     if path:
         check_config(config, default, str(path))
     for item in overrides:
@@ -31,6 +33,22 @@ def load_config(dataset: str, path: str | None = None, overrides: tuple[str, ...
         check_value(key, value, default, f"--set {item}")
         set_key(config, key, value)
     return config
+
+
+def config_file(name_or_path: str | Path, folder: str = ".") -> Path:
+    """A ``--config`` value: an existing file, else a shipped config by name (``vigor-fg2``; for
+    training ``tiny`` or ``train/tiny``: ``configs/[<folder>/]<name>.yaml``, in the checkout or the
+    wheel); a ConfigError names what exists."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    name = str(name_or_path).removesuffix(".yaml")
+    for shipped in (CONFIG_DIR / folder / f"{name}.yaml", CONFIG_DIR / f"{name}.yaml"):
+        if ".." not in name and shipped.is_file():
+            return shipped
+    names = sorted(str(p.relative_to(CONFIG_DIR).with_suffix("")) for p in CONFIG_DIR.rglob("*.yaml"))
+    raise ConfigError(f"{name_or_path}: no such config file, and no shipped config of that name "
+                      f"(shipped: {', '.join(names)})")
 
 
 def parse_value(text: str):

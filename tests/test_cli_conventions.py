@@ -100,3 +100,18 @@ def test_help_documents_the_exit_codes_and_every_option_has_help():
     missing = [f"{name} {param.opts[0]}" for name, command in commands(main) for param in command.params
                if isinstance(param, click.Option) and not param.help and not param.hidden]
     assert not missing, f"options without help: {missing}"
+
+
+def test_configs_by_name_or_path(tmp_path):
+    from pipeline.config import load_config
+    from pipeline.training import train_config
+
+    assert load_config("vigor", "vigor-fg2")["sat"]["fit"] == "tile"
+    assert train_config("tiny", ())["model"]["d_model"] == train_config("train/tiny", ())["model"]["d_model"] == 32
+    own = tmp_path / "mine.yaml"
+    own.write_text("extends: vigor\nshard_size: 7\n")
+    assert load_config("vigor", str(own))["shard_size"] == 7
+    run = _run("prepare", "--dataset", "vigor", "--root", str(tmp_path), "--out", str(tmp_path / "o"),
+               "--config", "vigor-fgg2")
+    line = _one_error_line(run)
+    assert run.returncode == 1 and "no shipped config of that name" in line and "vigor-fg2" in line
