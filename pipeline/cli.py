@@ -86,7 +86,8 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--workers", default=2, show_default=True, help="LocalCluster worker processes.")
 @click.option("--scheduler", default=None, help="Use an existing Dask cluster (tcp://host:8786).")
-@click.option("--config", "config_path", default=None, help="A YAML file or a shipped config by name (e.g. vigor-fg2) [default: configs/<dataset>.yaml].")
+@click.option("--config", "config_path", default=None, help="A YAML file or a shipped config by name (e.g. vigor-fg2) "
+                   "[default: configs/<dataset>.yaml].")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a config key, e.g. --set pano.height=256 (repeatable).")
 @click.option("--labels", default=None, help="Label folder: auto | corrected | original | <folder>.")
@@ -409,7 +410,8 @@ def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tupl
 @click.option("--manifest", required=True, help="Prepared dataset with cached DINOv2 features.")
 @click.option("--split", default="same_area/train", show_default=True,
               help="<protocol>/<role> of the manifest: same_area or cross_area, train / val / test.")
-@click.option("--config", "config_path", default=None, help="Training config: a YAML file or a shipped name (tiny, quick, wide; default train/vigor).")
+@click.option("--config", "config_path", default=None,
+              help="Training config: a YAML file or a shipped name (tiny, quick, wide; default train/vigor).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="e.g. --set train.epochs=5")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder (resumes from last.pt).")
 @click.option("--dinov2", "dinov2_path", default=None,
@@ -444,7 +446,8 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant
               help="known | unknown | 20 | 30 (repeatable)")
 @click.option("--ransac", is_flag=True,
               help="Also evaluate with RANSAC (100 x 256 pairs; inliers within model.ransac_threshold_m).")
-@click.option("--config", "config_path", default=None, help="Training config: a YAML file or a shipped name (tiny, quick, wide; default train/vigor).")
+@click.option("--config", "config_path", default=None,
+              help="Training config: a YAML file or a shipped name (tiny, quick, wide; default train/vigor).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a training config key.")
 @click.option("--out-csv", default=None,
               help="split,orientation,ransac,solver,roll,n,loc_fg2_mean_m (FG2's |t_hat - t|),loc_fg2_median_m,"
@@ -489,6 +492,39 @@ def _add_verbosity_options(group: click.Group) -> None:
 _add_verbosity_options(main)
 
 
+CREDENTIAL_ERRORS = ("NoCredentialsError", "PartialCredentialsError", "NoAuthTokenError", "DefaultCredentialsError")
+
+
+def storage_refusal(err: BaseException) -> str | None:
+    """One line for an object store or file system that refused us (no credentials, no access, no
+    such file): the user's to fix, not a bug. None for anything else."""
+    name = type(err).__name__
+    if name in CREDENTIAL_ERRORS:
+        return (f"{err} ({name}): the object store needs credentials; for S3 set AWS_PROFILE, or "
+                "AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY (and AWS_ENDPOINT_URL for a store that is not AWS)")
+    if isinstance(err, PermissionError):
+        return f"permission denied: {err}"
+    if isinstance(err, FileNotFoundError):
+        return f"not found: {err}"
+    return None
+
+
+def report_unexpected(err: BaseException) -> int:
+    """Print one line for an exception that is no UserError; the exit code: 1 for a storage refusal,
+    ``INTERNAL_ERROR`` for a bug (its traceback under -v)."""
+    import traceback
+
+    if (message := storage_refusal(err)) is not None:
+        click.echo(f"Error: {message}", err=True)
+        return 1
+    if verbosity() > 0:
+        traceback.print_exc()
+    first = (str(err).splitlines() or [""])[0][:200]
+    click.echo(f"Error: internal error, a bug ({type(err).__name__}: {first}); please report it with "
+               "the output of the same command run with -v", err=True)
+    return INTERNAL_ERROR
+
+
 def entry() -> None:
     """The console script: run a command, then leave through ``os._exit``.
 
@@ -498,7 +534,6 @@ def entry() -> None:
     command, with the streams flushed, keeps the exit code the command chose.
     """
     import os
-    import traceback
 
     from viewbridge.errors import UserError
 
@@ -518,13 +553,8 @@ def entry() -> None:
         code = 130
     except SystemExit as err:
         code = err.code if isinstance(err.code, int) else (0 if err.code is None else 1)
-    except BaseException as err:  # noqa: BLE001 - a bug: say so, fail
-        if verbosity() > 0:
-            traceback.print_exc()
-        first = (str(err).splitlines() or [""])[0][:200]
-        click.echo(f"Error: internal error, a bug ({type(err).__name__}: {first}); please report it with "
-                   "the output of the same command run with -v", err=True)
-        code = INTERNAL_ERROR
+    except BaseException as err:  # noqa: BLE001 - a storage refusal is the user's to fix; anything else a bug
+        code = report_unexpected(err)
     finally:
         sys.stdout.flush()
         sys.stderr.flush()

@@ -115,3 +115,12 @@ def test_configs_by_name_or_path(tmp_path):
                "--config", "vigor-fgg2")
     line = _one_error_line(run)
     assert run.returncode == 1 and "no shipped config of that name" in line and "vigor-fg2" in line
+
+
+def test_an_object_store_without_credentials_is_one_line_not_a_traceback(tmp_path):
+    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith("AWS_")}
+    env.update(AWS_EC2_METADATA_DISABLED="true", AWS_SHARED_CREDENTIALS_FILE=str(tmp_path / "none"),
+               AWS_CONFIG_FILE=str(tmp_path / "none"))
+    run = _run("prepare", "--dataset", "vigor", "--root", "s3://no-such-bucket/vigor", "--out", str(tmp_path / "o"),
+               env=env)
+    assert run.returncode == 1 and "needs credentials" in _one_error_line(run) and "AWS_PROFILE" in run.stderr
