@@ -23,7 +23,7 @@ from pipeline.atomic import write_bytes_atomic
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.manifest import TABLES
 from pipeline.output_guard import OWNER_MARKER, claim_output, owner_marker
-from pipeline.remote import is_local, local_path, read_url, with_retries
+from pipeline.remote import ShardChecksumError, fetch_verified, is_local, local_path, read_url, with_retries
 from viewbridge.errors import UserError
 
 
@@ -72,10 +72,10 @@ def content_path(relative: str, sha256: str) -> str:
 def _present(url: str, sha256: str, nbytes: int) -> bool:
     """Whether ``url`` already holds exactly these bytes (so it need not be written again)."""
     try:
-        data = read_url(url, max_bytes=nbytes)
-    except (FileNotFoundError, OSError):
+        fetch_verified(url, sha256, nbytes)
+    except (FileNotFoundError, OSError, ShardChecksumError):
         return False
-    return len(data) == nbytes and hashlib.sha256(data).hexdigest() == sha256
+    return True
 
 
 def _same_folder(source_manifest: str, dest: str) -> bool:

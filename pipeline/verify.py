@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import tarfile
 from dataclasses import dataclass, field
@@ -11,7 +10,7 @@ from tqdm import tqdm
 
 from pipeline.dataset import Dataset, open_dataset
 from pipeline.members import decode_member
-from pipeline.remote import check_inside, read_parquet, read_url
+from pipeline.remote import ShardChecksumError, read_parquet
 from pipeline.shards import DuplicateMemberError, iter_samples
 from viewbridge.errors import UserError
 
@@ -43,17 +42,13 @@ def check_shard(dataset: Dataset, shard: dict, decode: bool = True) -> tuple[lis
     url = dataset.shard_url(shard["url"])
     keys: list[str] = []
     try:
-        check_inside(url, dataset.url)
-        data = read_url(url, max_bytes=shard["bytes"])
+        data = dataset.read_shard(shard)  # the one checked read: inside the dataset, size and sha256
     except FileNotFoundError:
         return keys, f"{url}: missing (the manifest lists {shard['bytes']} bytes)"
+    except ShardChecksumError as err:
+        return keys, str(err)
     except (UserError, OSError) as err:
         return keys, f"{url}: could not be read ({str(err).splitlines()[0][:600]})"
-    if len(data) != shard["bytes"]:
-        return keys, f"{url}: {len(data)} bytes, manifest says {shard['bytes']}"
-    digest = hashlib.sha256(data).hexdigest()
-    if digest != shard["sha256"]:
-        return keys, f"{url}: sha256 {digest[:12]}... does not match the manifest's {shard['sha256'][:12]}..."
     expected = _fields_by_stage(dataset.manifest).get(shard["stage"], set())
     try:
         for key, members in iter_samples(io.BytesIO(data), url):
