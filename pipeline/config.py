@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import copy
-import hashlib
-import json
 from pathlib import Path
 
 import yaml
@@ -85,26 +83,3 @@ def set_key(config: dict, dotted: str, value) -> None:
     for part in parents:
         node = node.setdefault(part, {})
     node[last] = value
-
-
-RUNTIME_KEYS = ("max_error_rate", "models")
-
-
-def _sha(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
-
-
-def config_hash(config: dict) -> str:
-    """sha256 of what changes the images stage's bytes (model stages and run-time keys excluded)."""
-    from pipeline.model_stages import stage_names
-
-    relevant = copy.deepcopy(config)
-    for key in (*stage_names(), *RUNTIME_KEYS):
-        relevant.pop(key, None)
-    return _sha(relevant)
-
-
-def stage_hash(config: dict, stage: str, weights_sha256: str) -> str:
-    """sha256 of what changes a model stage's bytes: the images it reads, its section, its weights."""
-    section = {k: v for k, v in config[stage].items() if k != "weights"}
-    return _sha({"images": config_hash(config), stage: section, "weights": weights_sha256})

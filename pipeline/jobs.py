@@ -20,7 +20,6 @@ from tqdm import tqdm
 from pipeline import manifest as manifest_mod
 from pipeline import models
 from pipeline.atomic import TEMP_TAG, atomic_write
-from pipeline.config import config_hash, stage_hash
 from pipeline.console import library_log_level
 from pipeline.members import encode_member
 from pipeline.model_stages import model_stage, stage_names
@@ -31,6 +30,7 @@ from pipeline.remote import file_digest
 from pipeline.sample_builder import BUILDERS, quarantine_from
 from pipeline.shards import PartWriter, read_json_object, tar_bytes, write_json_atomic
 from pipeline.sources.common import check_complete
+from pipeline.stage_hashes import config_hash, stage_hash
 from pipeline.tables import BASE_INDEX_COLUMNS, INDEX_TYPES, QUARANTINE_TYPES, typed_table
 
 IMAGES = "images"
@@ -232,7 +232,8 @@ def stage_plan(config: dict, stages: tuple[str, ...]) -> dict[str, dict]:
             raise models.ModelError(f"stage {stage} needs a weights folder ({spec.weights_flag} PATH)")
         model_config = spec.check_weights(weights)
         sha = models.weights_sha256(weights)
-        facts[stage] = {"hash": stage_hash(config, stage, sha), "section": config[stage], "weights": weights,
+        facts[stage] = {"hash": stage_hash(config, stage, sha), "images_hash": config_hash(config),
+                        "section": config[stage], "weights": weights,
                         "weights_sha256": sha, "model_config": model_config}
     return facts
 

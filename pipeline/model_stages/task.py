@@ -17,7 +17,6 @@ from pathlib import Path
 import torch
 
 from pipeline import models
-from pipeline.config import config_hash
 from pipeline.members import decode_member, encode_member
 from pipeline.shards import PartWriter, iter_samples, tar_bytes, write_json_atomic
 
@@ -94,7 +93,7 @@ def build_model_shard(name: str, group: str, stage: str, config: dict, out: str,
             writer.place(tar_bytes([len(d) for _, d in members]))
             writer.add(members)
     marker = {"name": name, "group": group, "stage": stage, "nsamples": seen - len(missing),
-              "config_hash": facts["hash"], "images_hash": config_hash(config), "missing_keys": missing,
+              "config_hash": facts["hash"], "images_hash": facts["images_hash"], "missing_keys": missing,
               "quarantine": quarantine, "bytes_by_member": sizes, "stats": stats, "device": device,
               **{k: facts[k] for k in ("section", "weights", "weights_sha256", "model_config", "images_sha256")},
               **writer.close()}
