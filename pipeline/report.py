@@ -71,7 +71,7 @@ def _settings(manifest: dict) -> str:
             ["stored satellite crop", f"{sat.get('size')} px at {sat.get('gsd')} m/px "
              f"({sat.get('size', 0) * sat.get('gsd', 0):.1f} m), {sat.get('codec')}, fit {sat.get('fit', 'gsd')}, "
              f"fill {sat.get('fill', 'pad')}"],
-            ["labels", f"{source.get('label_folder')} (fingerprint {str(source.get('split_fingerprint'))[:12]})"],
+            ["labels", f"{label_folder(source)} (fingerprint {str(source.get('split_fingerprint'))[:12]})"],
             ["semi-positives", str(c.get("semi_positives", "-"))],
             ["validation", f"{c.get('val_fraction')} of each protocol's training panoramas, "
                            f"seed {c.get('split_seed')}"],
@@ -81,6 +81,13 @@ def _settings(manifest: dict) -> str:
     if "split_shift_px" in sat:
         rows.append(["split shift", f"{sat['split_shift_px']} tile px (Slice-Loc)"])
     return "<h2>Settings</h2>" + _table(["setting", "value"], rows, left=2, check="setting")
+
+
+def label_folder(source: dict) -> str:
+    """The label folder as the user named the root: ``<root>/splits__corrected`` when it lies inside it."""
+    folder, root = str(source.get("label_folder")), str(source.get("root"))
+    name = folder.rstrip("/").rsplit("/", 1)[-1]
+    return f"{root.rstrip('/')}/{name}" if folder.rstrip("/").endswith(f"{Path(root).name}/{name}") else folder
 
 
 def _audit_plots(audit_dir: Path) -> str:
