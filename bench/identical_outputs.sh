@@ -11,15 +11,19 @@ work=$(mktemp -d); trap 'git -C "$repo" worktree remove --force "$work/a" >/dev/
   git -C "$repo" worktree remove --force "$work/b" >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
 git -C "$repo" worktree add -q --detach "$work/a" "$base"
 git -C "$repo" worktree add -q --detach "$work/b" "$other"
+cd "$work"
 PYTHONPATH="$work/b" "$py" -m pipeline synth --out "$work/vigor" --panoramas 24 --pano-size 256x512 >/dev/null
 PYTHONPATH="$work/b" "$py" -m pipeline synth --layout dressd --out "$work/dressd" --panoramas 12 >/dev/null
 small=(--set source_sizes.pano=[256,512] --set pano.height=128 --set pano.width=256 --set sat.size=128 --set sat.gsd=0.6)
+cd "$work"  # `python -m` puts the working folder first on sys.path: never this checkout's code
 for side in a b; do  # no -q: an older commit may not have it
   PYTHONPATH="$work/$side" "$py" -m pipeline prepare --dataset vigor --root "$work/vigor" --out "$work/$side-vigor" \
     --workers 1 --no-progress "${small[@]}" >/dev/null
   PYTHONPATH="$work/$side" "$py" -m pipeline build-cvfm --root "$work/dressd" --out "$work/$side-cvfm" --workers 1 \
     --no-progress --set pano.height=256 --set pano.width=512 --set sat.size=320 --set sat.gsd=0.24 >/dev/null
 done
+PYTHONPATH="$work/a" "$py" -c "import pipeline, sys; sys.exit(not pipeline.__file__.startswith('$work/a'))" \
+  || { echo "the base commit's code did not run" >&2; exit 2; }
 "$py" - "$work" <<'PY'
 import hashlib, json, sys
 from pathlib import Path
