@@ -472,6 +472,33 @@ def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, 
         say(f"csv: {out_csv}")
 
 
+@main.group("config")
+def config_group() -> None:
+    """The shipped configs, every key with its meaning."""
+
+
+@config_group.command("show")
+@click.argument("name", default="vigor")
+@click.option("--resolved", is_flag=True, help="Print the merged settings as YAML instead of the commented files.")
+def config_show(name: str, resolved: bool) -> None:
+    """Print config NAME (vigor, dressd, cvfm, vigor-fg2, train/vigor, tiny, ... or a path) with the
+    comments that say what each key means, then each file it extends."""
+    import yaml
+
+    from pipeline.config import config_chain, read_config_file
+    from pipeline.config_schema import ConfigError
+
+    try:
+        chain = config_chain(name)  # a dataset config (vigor is the dataset's; train/vigor the trainer's)
+    except ConfigError:
+        chain = config_chain(name, "train")  # tiny, quick, wide
+    if resolved:
+        say(yaml.safe_dump(read_config_file(chain[0]), sort_keys=False).rstrip())
+        return
+    for path in chain:
+        say(f"# ---- {path.name} ({path})\n{path.read_text().rstrip()}")
+
+
 def _verbosity_after_the_command(ctx: click.Context, param: click.Parameter, value) -> None:
     """``-v`` / ``-q`` given after a command name (``pipeline prepare ... -v``) mean what they mean before it."""
     if value:

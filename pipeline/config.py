@@ -17,10 +17,10 @@ def load_config(dataset: str, path: str | None = None, overrides: tuple[str, ...
     A config file and every override are checked against the dataset's built-in defaults (the
     schema: pipeline.config_schema): unknown keys, wrong types and values out of range are refused
     with the file or the ``--set`` at fault named."""
-    default = _read(CONFIG_DIR / f"{dataset}.yaml")
+    default = read_config_file(CONFIG_DIR / f"{dataset}.yaml")
     if path:
         path = config_file(path, str(Path(dataset).parent))
-    config = _read(path) if path else copy.deepcopy(default)
+    config = read_config_file(path) if path else copy.deepcopy(default)
     if path:
         check_config(config, default, str(path))
     for item in overrides:
@@ -49,6 +49,14 @@ def config_file(name_or_path: str | Path, folder: str = ".") -> Path:
                       f"(shipped: {', '.join(names)})")
 
 
+def config_chain(name_or_path: str | Path, folder: str = ".") -> list[Path]:
+    """A config file and the files it extends, the file itself first."""
+    chain = [config_file(name_or_path, folder)]
+    while parent := (yaml.safe_load(chain[-1].read_text()) or {}).get("extends"):
+        chain.append(CONFIG_DIR / f"{parent}.yaml")
+    return chain
+
+
 def parse_value(text: str):
     """An override's value as YAML, except that ``2e-3`` is a number (YAML 1.1 reads it as a string)."""
     value = yaml.safe_load(text)
@@ -60,13 +68,13 @@ def parse_value(text: str):
     return value
 
 
-def _read(source: Path) -> dict:
+def read_config_file(source: Path) -> dict:
     """A YAML config; ``extends: NAME`` merges it over configs/NAME.yaml."""
     if not source.is_file():
         raise ConfigError(f"{source}: config file not found")
     config = yaml.safe_load(source.read_text()) or {}
     parent = config.pop("extends", None)
-    return _merge(_read(CONFIG_DIR / f"{parent}.yaml"), config) if parent else config
+    return _merge(read_config_file(CONFIG_DIR / f"{parent}.yaml"), config) if parent else config
 
 
 def _merge(base: dict, over: dict) -> dict:

@@ -582,7 +582,14 @@ class StreamLoader:
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "global_batches_done": self.global_done, "seed": self.config.seed,
                 "batch_size": self.config.batch_size, "rank": self.rank, "world_size": self.world,
-                "num_workers": self.num_workers}
+                "num_workers": self.num_workers, "selection": self.selection()}
+
+    def selection(self) -> str:
+        """What the stream covers (split, cities, keys) as a short hash: a resume must cover the same."""
+        c = self.config
+        chosen = [c.split, sorted(c.cities) if c.cities is not None else None,
+                  sorted(c.keys) if c.keys is not None else None]
+        return hashlib.sha256(repr(chosen).encode()).hexdigest()[:16]
 
     def load_state_dict(self, state: dict) -> None:
         """Resume from a saved state (rank 0's is enough), on any world size and worker count."""
@@ -593,6 +600,9 @@ class StreamLoader:
             mine = {"seed": self.config.seed, "batch_size": self.config.batch_size}[k]
             if state[k] != mine:
                 raise StreamError(f"cannot resume: the saved stream had {k}={state[k]}, this one {mine}")
+        if state.get("selection", self.selection()) != self.selection():
+            raise StreamError("cannot resume: the saved stream covered another split, city or key selection "
+                              "(the order of positions would not be the same)")
         self.epoch, self.start, self.batches_done = state["epoch"], int(state["global_batches_done"]), 0
 
     def __iter__(self):

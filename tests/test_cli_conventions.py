@@ -124,3 +124,16 @@ def test_an_object_store_without_credentials_is_one_line_not_a_traceback(tmp_pat
     run = _run("prepare", "--dataset", "vigor", "--root", "s3://no-such-bucket/vigor", "--out", str(tmp_path / "o"),
                env=env)
     assert run.returncode == 1 and "needs credentials" in _one_error_line(run) and "AWS_PROFILE" in run.stderr
+
+
+def test_config_show_lists_every_key_with_its_meaning():
+    import yaml
+
+    run = _run("config", "show", "vigor")
+    assert run.returncode == 0 and "fill: pad" in run.stdout and "mosaic (VIGOR: the neighbouring tiles" in run.stdout
+    tiny = _run("config", "show", "tiny").stdout
+    assert "# ---- tiny.yaml" in tiny and "# ---- vigor.yaml" in tiny and "token_input: projected" in tiny
+    resolved = yaml.safe_load(_run("config", "show", "vigor-fg2", "--resolved").stdout)
+    assert resolved["sat"]["fit"] == "tile" and resolved["sat"]["gsd"] == 0.12 and "extends" not in resolved
+    unknown = _run("config", "show", "nope")
+    assert unknown.returncode == 1 and "shipped:" in _one_error_line(unknown)

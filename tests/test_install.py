@@ -73,4 +73,7 @@ def test_wheel_runs_synth_prepare_verify_report_outside_the_checkout(installed, 
     run(installed, tmp_path, "report", "shards/manifest.json", "--out", "report")
     page = (tmp_path / "report" / "report.html").read_text()
     assert all(f"<h2>{section}" in page for section in ("Counts", "Geometry", "Stages", "Samples"))
-    assert len(list((tmp_path / "report").glob("thumb_*.png"))) == 6
+    assert len(list((tmp_path / "report").glob("thumb_*.jpg"))) == 6
+    version = run(installed, tmp_path, "--version").stdout  # the wheel recorded its commit, or says unknown
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert "(viewbridge 0.1.0, commit " in version and (head[:12] in version or "commit unknown" in version)

@@ -45,6 +45,9 @@ def test_a_key_file_yields_exactly_its_keys_and_resumes_where_it_stopped(small_d
     resumed = open_stream(manifest, SPLIT, **options)
     resumed.load_state_dict(state)
     assert head + _keys(resumed) == whole  # the same order, nothing twice, nothing lost
+    narrower = open_stream(manifest, SPLIT, **{**options, "keys": chosen[:-1]})
+    with pytest.raises(StreamError, match="cannot resume: the saved stream covered another split, city or key"):
+        narrower.load_state_dict(state)
 
 
 def test_filters_that_match_nothing_in_the_split_are_refused(small_dataset, index):
