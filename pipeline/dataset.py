@@ -4,13 +4,18 @@ loads again. Every reader takes a manifest URL or a :class:`Dataset` (``open_dat
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.manifest import read_manifest, shard_url, table_url
+from pipeline.members import decode_member
 from pipeline.remote import check_inside, fetch_verified, read_parquet
+from pipeline.shards import iter_samples
+from viewbridge.errors import UserError
 
 MAX_TABLE_BYTES = 4 << 30  # the index of all of VIGOR with its semi-positives is about 80 MB
 
@@ -71,3 +76,35 @@ def open_dataset(source: str | Dataset, allow_unsafe: bool = False) -> Dataset:
     if isinstance(source, Dataset):
         return source
     return Dataset(source, *read_manifest(source, allow_unsafe=allow_unsafe))
+
+
+class SampleError(UserError):
+    """A sample that cannot be read or has no images (the message says why)."""
+
+
+def stored_images(sample: dict, dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """(panorama, satellite crop) of a sample read by :func:`read_sample`."""
+    if "pano.jpg" not in sample:
+        raise SampleError(f"{dataset.url}: a fields-only CVFM build has no images to draw on; rebuild the "
+                           "pairs to look at with images (`pipeline build-cvfm --accept-list keys.txt`)")
+    return sample["pano.jpg"], next(v for k, v in sample.items() if k.startswith("sat."))
+
+
+def read_sample(dataset: Dataset, key: str, shard: str | None = None) -> dict:
+    """{ext: decoded member} of one sample, from every stage's shard.
+
+    ``shard``: the sample's images-stage shard (index.parquet's column), when the caller has read
+    the index already (:meth:`Dataset.shards_of`); else the index is read for this key."""
+    if shard is None:
+        shard = dataset.shards_of([key]).get(key)
+        if shard is None:
+            raise SampleError(f"{key!r} is not in {dataset.url} (see index.parquet for the keys)")
+    name = next((e["name"] for e in dataset.manifest["shards"] if e["url"] == shard), None)
+    sample: dict = {}
+    for entry in dataset.manifest["shards"]:  # every stage's parts of that shard
+        if entry["name"] != name:
+            continue
+        for k, members in iter_samples(io.BytesIO(dataset.read_shard(entry)), entry["url"]):
+            if k == key:
+                sample.update({ext: decode_member(ext, d) for ext, d in members.items()})
+    return sample

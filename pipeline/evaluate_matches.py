@@ -6,18 +6,16 @@ import csv
 import io
 from dataclasses import replace
 
-import numpy as np
-
 from pipeline.dataset import Dataset, open_dataset
-from pipeline.members import decode_member, read_npz
+from pipeline.match_files import load_dense, load_predictions
+from pipeline.members import decode_member
 from pipeline.provenance import provenance
-from pipeline.remote import file_digest, read_parquet, read_url
+from pipeline.remote import file_digest
 from pipeline.shards import iter_samples
 from pipeline.stages.cvfm import decode_field
 from viewbridge.errors import UserError
 from viewbridge.metrics import MatchScore, cvfm_scores, dense_scores
 
-COLUMNS = ("key", "rank", "grd_x", "grd_y", "sat_x", "sat_y", "score")
 TOPK_TABLE = tuple(range(10, 101, 10))
 
 
@@ -39,31 +37,6 @@ def load_fields(source: str | Dataset) -> tuple[dict, Dataset]:
             field, valid = decode_field(decode_member("cvfm.npz", members["cvfm.npz"]))
             pairs[key] = (field, valid, (meta["pano_width"], meta["pano_height"]))
     return pairs, dataset
-
-
-def load_predictions(path: str) -> dict:
-    """key -> (grd_xy, sat_xy) sorted by rank, from Parquet with the documented columns."""
-    table = read_parquet(path)
-    missing = [c for c in COLUMNS if c not in table.column_names]
-    if missing:
-        raise EvaluationError(f"{path}: missing column(s) {', '.join(missing)}; expected "
-                              f"{', '.join(COLUMNS)} (coordinates in the stored panorama and satellite "
-                              "image; rank 0 = best)")
-    cols = {c: table[c].to_numpy(zero_copy_only=False) for c in COLUMNS}
-    order = np.lexsort((cols["rank"], cols["key"]))
-    out: dict = {}
-    keys = cols["key"][order]
-    grd = np.stack([cols["grd_x"], cols["grd_y"]], 1)[order].astype(np.float64)
-    sat = np.stack([cols["sat_x"], cols["sat_y"]], 1)[order].astype(np.float64)
-    bounds = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1], True])
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        out[str(keys[a])] = (grd[a:b], sat[a:b])
-    return out
-
-
-def load_dense(path: str, dtype=np.float64) -> dict:
-    """key -> array from an .npz with one array per key (predicted fields, depth-model outputs)."""
-    return {k: v.astype(dtype) for k, v in read_npz(read_url(path), path).items()}
 
 
 def labelled(spec: str) -> tuple[str, str]:

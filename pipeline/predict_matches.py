@@ -23,11 +23,10 @@ from tqdm import tqdm
 from pipeline import models
 from pipeline.atomic import atomic_write
 from pipeline.dataset import Dataset, open_dataset
-from pipeline.evaluate_matches import COLUMNS, load_dense
+from pipeline.match_files import COLUMNS, load_dense
 from pipeline.online_backbone import image_tokens
 from pipeline.stages.height import inverse_depth
-from pipeline.stream import open_stream
-from pipeline.training import token_width
+from pipeline.stream import open_stream, token_width
 from viewbridge import dense_matching, matches
 from viewbridge.batch import batch_to
 from viewbridge.errors import UserError

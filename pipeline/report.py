@@ -18,10 +18,10 @@ import cv2
 import numpy as np
 
 from pipeline.atomic import write_image_atomic
-from pipeline.dataset import Dataset, open_dataset
-from pipeline.inspect_sample import draw_cvfm, draw_panorama, draw_satellite, read_sample, stored_images
+from pipeline.dataset import Dataset, open_dataset, read_sample, stored_images
 from pipeline.output_guard import claim_output
 from pipeline.provenance import code_version
+from pipeline.sample_drawing import draw_cvfm, draw_panorama, draw_satellite
 from pipeline.sources.common import missing_split_lines
 from pipeline.stages.cvfm import decode_field
 from pipeline.svg_plots import svg_histogram

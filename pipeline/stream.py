@@ -655,3 +655,12 @@ def open_stream(dataset: str | Dataset, split: str, *, epoch: int = 0, num_worke
             options[name] = key_list(options[name], name)
     config = StreamConfig(manifest_url=url, split=split, manifest=manifest, **options)
     return StreamLoader(config, epoch, num_workers, rank, world_size, pin_memory, persistent_workers)
+
+
+def token_width(dataset: Dataset) -> int:
+    """Channels of the dataset's cached tokens: recorded in the manifest, else read from one sample."""
+    width = dataset.feature_width()
+    if width is None:  # a manifest written before the width was recorded
+        first = next(iter(open_stream(dataset, "all", fields=("grd_dino", "meta"), batch_size=1, shuffle=False)))
+        width = int(first["grd_dino"].shape[-1])
+    return width

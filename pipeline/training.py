@@ -14,10 +14,10 @@ import torch
 from pipeline import models
 from pipeline.allocator import keep_freed_memory
 from pipeline.config import load_config
-from pipeline.dataset import Dataset, open_dataset
+from pipeline.dataset import Dataset, open_dataset, read_sample
 from pipeline.model_stages import stream_fields
 from pipeline.provenance import code_version, command_line, provenance
-from pipeline.stream import StreamError, dist_info, open_stream
+from pipeline.stream import StreamError, dist_info, open_stream, token_width
 from viewbridge.evaluate import evaluate_loader, summarize
 from viewbridge.model.config import ModelConfig
 from viewbridge.train import TrainConfig, load_model, train
@@ -124,15 +124,6 @@ def run_train(manifest_url: str, split: str, cfg: dict, out: str, log=print, all
                              "command": command_line(), **cfg})
 
 
-def token_width(dataset: Dataset) -> int:
-    """Channels of the dataset's cached tokens: recorded in the manifest, else read from one sample."""
-    width = dataset.feature_width()
-    if width is None:  # a manifest written before the width was recorded
-        first = next(iter(open_stream(dataset, "all", fields=("grd_dino", "meta"), batch_size=1, shuffle=False)))
-        width = int(first["grd_dino"].shape[-1])
-    return width
-
-
 def roll_method(orientation: str, cfg: dict, approximate_roll: bool) -> str:
     """How a rotated run (training or evaluation) turns the panorama: ``none`` (known), ``pixel``
     (DINOv2 runs on the pixel-rolled panorama, as the paper and FG2) or ``token-roll`` (cached token
@@ -221,7 +212,6 @@ def plot_samples(records: list[dict], dataset: Dataset, png: str, count: int = 4
     """Satellite crops with the true (green) and predicted (red) camera and heading."""
     import cv2
 
-    from pipeline.inspect_sample import read_sample
 
     tiles = []
     shards = dataset.shards_of([r["key"] for r in records[:count]])

@@ -153,7 +153,7 @@ def test_a_lying_prediction_file_is_refused_by_the_dense_loader(tmp_path):
     """--dense and --ground-depth files (pipeline.evaluate_matches.load_dense) are read the same way."""
     import zipfile
 
-    from pipeline.evaluate_matches import load_dense
+    from pipeline.match_files import load_dense
     from pipeline.members import MemberError
 
     bomb = tmp_path / "dense.npz"

@@ -228,8 +228,7 @@ def test_a_stage_added_later_keeps_the_first_ones_facts_and_bytes(vigor_world, t
 def test_a_byte_cap_cuts_every_stage_into_parts_near_it(vigor_world, tiny_models, tmp_path):
     """``shard_bytes``: each stage's tars stay near the cap (a sample is never split), the parts of a
     stage together hold its shard, and the stream, verify and inspect read them as one shard."""
-    from pipeline.dataset import open_dataset
-    from pipeline.inspect_sample import read_sample
+    from pipeline.dataset import open_dataset, read_sample
     from pipeline.stream import open_stream
 
     cap = 48_000

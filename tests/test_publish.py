@@ -7,8 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import pipeline.publish
-from pipeline.dataset import open_dataset
-from pipeline.inspect_sample import read_sample
+from pipeline.dataset import open_dataset, read_sample
 from pipeline.publish import PublishError, publish
 from pipeline.verify import verify
 from tests.conftest import run_prepare, small_config
