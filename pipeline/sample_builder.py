@@ -69,7 +69,8 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
     neighbours = sample.extra.get("neighbours", [])  # sat.fill: mosaic (VIGOR's tile grid)
     if neighbours:
         plan = mosaic_plan(crop, tile_hw[1], [(dx, dy) for _, dx, dy in neighbours])
-        neighbours = [neighbours[i] for i in mosaic_owners(plan)]  # only the tiles that give pixels are read
+        owners = mosaic_owners(plan)  # only the tiles that give pixels are read
+        neighbours, plan = [neighbours[i] for i in owners], [plan[0], *(plan[i + 1] for i in owners)]
         covered = mosaic_coverage(plan)
         valid_box, real = covered_box(covered), float(covered.mean())
     else:
@@ -95,7 +96,7 @@ def build_members(sample: Sample, config: dict, with_images: bool = True
     codec = sat_cfg["codec"]
     if neighbours:
         others = [(source_images.decode(read_bytes(path), path, src_sat_hw), dx, dy) for path, dx, dy in neighbours]
-        sat = mosaic_crop(tile, crop, others)
+        sat = mosaic_crop(tile, crop, others, plan)
     else:
         sat = warp_crop(tile, crop)
     return row, [

@@ -110,14 +110,15 @@ def covered_box(covered: np.ndarray) -> tuple[float, float, float, float]:
     return float(x0), float(y0), float(x1), float(y1)
 
 
-def mosaic_crop(tile: np.ndarray, geo: CropGeometry, neighbours: list[tuple[np.ndarray, float, float]]) -> np.ndarray:
+def mosaic_crop(tile: np.ndarray, geo: CropGeometry, neighbours: list[tuple[np.ndarray, float, float]],
+                plan: list[list[np.ndarray]]) -> np.ndarray:
     """The crop with pixels beyond ``tile`` taken from ``neighbours`` (image, dx, dy: its centre's
     offset in tile pixels, east and south), resampled with the same transform, each pixel from its
-    owner in :func:`mosaic_plan` (the edge pixel repeated on a rim); pixels no tile covers stay black.
-    The crop's own tile gives the same pixels as :func:`warp_crop` wherever its footprint is whole."""
+    owner in ``plan`` (:func:`mosaic_plan`'s, one entry per tile, the crop's own first; the edge pixel
+    repeated on a rim); pixels no tile covers stay black. The crop's own tile gives the same pixels as
+    :func:`warp_crop` wherever its footprint is whole."""
     out = np.zeros((geo.size, geo.size) + tile.shape[2:], tile.dtype)
     tiles = [(tile, 0.0, 0.0), *neighbours]
-    plan = mosaic_plan(geo, tile.shape[1], [(dx, dy) for _, dx, dy in neighbours])
     for (image, dx, dy), owner in zip(tiles, plan, strict=True):
         moved = replace(geo, offset_x=geo.offset_x + geo.scale * dx, offset_y=geo.offset_y + geo.scale * dy)
         for mask, border in zip(owner, (cv2.BORDER_CONSTANT, cv2.BORDER_REPLICATE), strict=True):
