@@ -102,10 +102,10 @@ def write_csv(path: str, scores: list[MatchScore], info: dict) -> None:
     fields = ["method", "n_matches", "pct_5px", "pct_10px", "pct_15px", "valid", "recall_15px", "predictions",
               "predictions_sha256", "dataset", "dataset_sha256", "code_version", "command"]
     made_by = {**provenance(), "dataset": info["dataset"], "dataset_sha256": info["dataset_sha256"]}
+    digests = {label: file_digest(path)[1] for label, path in info["sources"].items()}  # once a file, not a row
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         for s in scores:
             row = {k: ("" if v is None else round(v, 4) if isinstance(v, float) else v) for k, v in s.row().items()}
-            source = info["sources"].get(s.method)
-            writer.writerow({**row, **made_by, "predictions_sha256": file_digest(source)[1] if source else ""})
+            writer.writerow({**row, **made_by, "predictions_sha256": digests.get(s.method, "")})
