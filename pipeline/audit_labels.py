@@ -116,6 +116,16 @@ def audit_dressd(root: str) -> Audit:
     return audit
 
 
+AUDITS = {"vigor": audit_labels, "dressd": lambda root, _labels: audit_dressd(root)}  # layout -> (root, labels)
+
+
+def audit_layout(layout: str, root: str, labels: str = "auto") -> Audit:
+    """The audit of a root in ``layout`` (``pipeline.datasets.LAYOUTS``); ``labels`` is VIGOR's label folder."""
+    if layout not in AUDITS:
+        raise ValueError(f"no label audit for the {layout!r} layout (known: {', '.join(AUDITS)})")
+    return AUDITS[layout](root, labels)
+
+
 def format_table(audit: Audit) -> str:
     lines = [f"labels: {audit.folder}",
              f"{'city':<13} {'split file':<44} {'kind':<13} {'count':>6} | {'median':>7} {'p99':>7} {'max px':>7} "

@@ -7,8 +7,8 @@ import sys
 import click
 
 from pipeline.console import configure, progress, say, verbosity
+from pipeline.datasets import LAYOUTS, PREPARE_DATASETS
 from pipeline.provenance import package_version
-from pipeline.sources import PREPARE_DATASETS
 
 EXIT_CODES = ("Exit codes: 0 done; 1 a user error (one line on stderr saying what and where); 2 a usage error "
               "(a wrong option); 70 an internal error, a bug (one line; the traceback with -v); 130 interrupted.")
@@ -40,7 +40,7 @@ def main(verbose: int, quiet: bool) -> None:
 
 
 @main.command()
-@click.option("--layout", type=click.Choice(["vigor", "dressd"]), default="vigor", show_default=True,
+@click.option("--layout", type=click.Choice(LAYOUTS), default="vigor", show_default=True,
               help="On-disk layout to write.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output root.")
 @click.option("--panoramas", default=200, show_default=True, help="Cameras, spread over the cities.")
@@ -57,8 +57,7 @@ def main(verbose: int, quiet: bool) -> None:
 def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_fraction: float | None,
           pano_size: str | None, neighbour_tiles: bool) -> None:
     """Render a synthetic city into a real dataset layout (the truth goes to OUT/_synth/)."""
-    from pipeline.synth.dressd_layout import write_dressd_world
-    from pipeline.synth.vigor_layout import write_vigor_world
+    from pipeline.synth import WRITERS
 
     options = {}
     if test_fraction is not None:
@@ -73,8 +72,7 @@ def synth(layout: str, out: str, panoramas: int, seed: int, workers: int, test_f
         options["neighbour_tiles"] = True
     if options and layout != "vigor":
         raise click.UsageError("--test-fraction, --pano-size and --neighbour-tiles apply to --layout vigor only")
-    writer = write_vigor_world if layout == "vigor" else write_dressd_world
-    info = writer(out, panoramas=panoramas, seed=seed, workers=workers, **options)
+    info = WRITERS[layout](out, panoramas=panoramas, seed=seed, workers=workers, **options)
     say(f"synth {layout}: {info['panoramas']} panoramas, {info['satellite']} satellite "
                f"tiles over {', '.join(info['cities'])} -> {out}")
 
@@ -226,7 +224,7 @@ def report(manifest: str, out: str, audit_dir: str | None, thumbnails: int) -> N
 @main.command("audit-labels")
 @click.option("--root", required=True, help="Dataset root (local path or fsspec URL); for VIGOR label files "
               "alone are enough.")
-@click.option("--dataset", type=click.Choice(["vigor", "dressd"]), default="vigor", show_default=True,
+@click.option("--dataset", type=click.Choice(LAYOUTS), default="vigor", show_default=True,
               help="vigor: label deltas against the names; dressd: each pair's camera (from its name) against "
                    "its tile's centre (Slice-Loc's camera).")
 @click.option("--labels", default="auto", show_default=True, help="VIGOR: auto | corrected | original | <folder>")
@@ -236,9 +234,9 @@ def audit_labels_cmd(root: str, dataset: str, labels: str, out: str) -> None:
     """Re-derive labels from the file names' coordinates and compare: VIGOR's deltas, DReSS-D's cameras."""
     from pathlib import Path
 
-    from pipeline.audit_labels import audit_dressd, audit_labels, format_table, write_outputs
+    from pipeline.audit_labels import audit_layout, format_table, write_outputs
 
-    audit = audit_labels(root, labels) if dataset == "vigor" else audit_dressd(root)
+    audit = audit_layout(dataset, root, labels)
     say(format_table(audit))
     for path in write_outputs(audit, Path(out)):
         say(f"wrote {path}")
@@ -275,7 +273,7 @@ def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -
 
     dataset = open_dataset(manifest)
     key = key or dataset.table("index", columns=["key"])["key"][0].as_py()
-    if dataset.kind == "cvfm":
+    if dataset.description.correspondence:
         meta = inspect_cvfm(dataset, key, out_png, matches)
     else:
         meta = inspect_images(dataset, key, out_png)

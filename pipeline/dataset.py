@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from pipeline.datasets import DatasetKind, dataset_kind
 from pipeline.manifest import read_manifest, shard_url, table_url
 from pipeline.members import decode_member
 from pipeline.remote import check_inside, fetch_verified, read_parquet
@@ -28,8 +29,13 @@ class Dataset:
 
     @property
     def kind(self) -> str:
-        """vigor | dressd | cvfm."""
+        """The dataset's name (vigor | dressd | cvfm)."""
         return self.manifest["dataset"]
+
+    @property
+    def description(self) -> DatasetKind:
+        """What the pipeline knows of this kind of dataset (``pipeline/datasets.py``)."""
+        return dataset_kind(self.kind)
 
     def has(self, member: str) -> bool:
         """Whether the dataset holds a tar member of this extension (e.g. ``grd_dino.npy``)."""

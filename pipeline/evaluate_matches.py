@@ -26,7 +26,7 @@ class EvaluationError(UserError):
 def load_fields(source: str | Dataset) -> tuple[dict, Dataset]:
     """(key -> (field_xy, valid, (W, H)), the dataset) for every pair of a CVFM dataset."""
     dataset = open_dataset(source)
-    if dataset.kind != "cvfm":
+    if not dataset.description.correspondence:
         raise EvaluationError(f"{dataset.url}: a {dataset.kind!r} dataset, not CVFM "
                               "(build one with `pipeline build-cvfm`)")
     pairs = {}

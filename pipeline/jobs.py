@@ -20,6 +20,7 @@ from tqdm import tqdm
 from pipeline import manifest as manifest_mod
 from pipeline import models
 from pipeline.atomic import TEMP_TAG, atomic_write
+from pipeline.commits import commit, marker_parts, marker_path, read_marker, shard_path
 from pipeline.console import library_log_level
 from pipeline.members import encode_member
 from pipeline.model_stages import model_stage, stage_names
@@ -27,8 +28,8 @@ from pipeline.model_stages.task import build_model_shard
 from pipeline.output_guard import check_not_foreign, claim_output, output_lock
 from pipeline.records import BadInput, Sample
 from pipeline.remote import file_digest
-from pipeline.sample_builder import BUILDERS, quarantine_from
-from pipeline.shards import PartWriter, read_json_object, tar_bytes, write_json_atomic
+from pipeline.sample_builder import builder_for, quarantine_from
+from pipeline.shards import PartWriter, tar_bytes, write_json_atomic
 from pipeline.sources.common import check_complete
 from pipeline.stage_hashes import config_hash, stage_hash
 from pipeline.tables import BASE_INDEX_COLUMNS, INDEX_TYPES, QUARANTINE_TYPES, typed_table
@@ -44,7 +45,7 @@ class ShardPlan:
     samples: list[Sample]
 
     def url(self, stage: str) -> str:
-        return f"shards/{stage}/{self.group}/{self.name}.tar"
+        return shard_path(stage, self.group, self.name)
 
 
 @dataclass
@@ -74,17 +75,13 @@ def plan_shards(samples: list[Sample], shard_size: int) -> list[ShardPlan]:
     return plans
 
 
-def marker_path(out: Path, stage: str, plan: ShardPlan) -> Path:
-    return out / "_commits" / stage / f"{plan.name}.json"
-
-
 def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> dict:
     """The Dask task: one shard of the images stage; returns its commit marker."""
     out_dir = Path(out)
     rows, quarantine = [], []
     bytes_by_member: Counter = Counter()
     writer = PartWriter(out_dir, plan.url(IMAGES), int(config["shard_bytes"]))
-    build = BUILDERS[config["dataset"]]
+    build = builder_for(config["dataset"])
     for sample in plan.samples:
         try:
             row, sample_members = build(sample, config)
@@ -103,18 +100,8 @@ def build_image_shard(plan: ShardPlan, config: dict, out: str, chash: str) -> di
         for name, data in members:
             bytes_by_member[name.split(".", 1)[1]] += len(data)
         rows.append(row)
-    marker = {"name": plan.name, "group": plan.group, "stage": IMAGES, "nsamples": len(rows),
-              "config_hash": chash, "rows": rows, "quarantine": quarantine,
-              "bytes_by_member": dict(bytes_by_member), **writer.close()}
-    write_json_atomic(marker_path(out_dir, IMAGES, plan), marker)
-    return marker
-
-
-def read_marker(path: Path) -> dict | None:
-    """A commit marker, or None when it is missing or not a marker (garbage means not committed)."""
-    marker = read_json_object(path)
-    needed = ("shard", "name", "config_hash", "bytes", "sha256")
-    return marker if marker is not None and all(k in marker for k in needed) else None
+    return commit(out_dir, IMAGES, plan.name, plan.group, len(rows), chash,
+                  {"rows": rows, "quarantine": quarantine, "bytes_by_member": dict(bytes_by_member)}, writer.close())
 
 
 TRANSIENT_REASONS = frozenset({"read_error"})  # quarantined for a failure that another try may not meet
@@ -127,7 +114,7 @@ def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str, retry_tra
     With ``retry_transient``, a shard that quarantined a sample for a transient reason (a read error
     that outlasted the retries) is redone too, so a rerun re-attempts exactly those samples' shards.
     """
-    marker = read_marker(marker_path(out, stage, plan))
+    marker = read_marker(marker_path(out, stage, plan.name))
     if marker is None or marker["config_hash"] != chash:
         return None
     if retry_transient and any(q.get("reason") in TRANSIENT_REASONS for q in marker.get("quarantine", [])):
@@ -137,14 +124,6 @@ def load_committed(out: Path, stage: str, plan: ShardPlan, chash: str, retry_tra
         if not tar.is_file() or file_digest(tar, part["bytes"]) != (part["bytes"], part["sha256"]):
             return None
     return marker
-
-
-def marker_parts(marker: dict) -> list[dict]:
-    """The tar parts a commit marker names (markers written before parts name their one shard)."""
-    if "parts" in marker:
-        return marker["parts"]
-    return [] if marker["shard"] is None else [{"url": marker["shard"], "nsamples": marker.get("nsamples", 0),
-                                                 "bytes": marker["bytes"], "sha256": marker["sha256"]}]
 
 
 @contextlib.contextmanager
@@ -174,18 +153,11 @@ def warm_worker() -> None:
 def run_tasks(client, plans: list[ShardPlan], config: dict, out: Path, chash: str,
               progress: bool) -> list[dict]:
     """Submit one task per shard; markers come back as they finish (retried on worker loss)."""
-    from dask.distributed import as_completed
 
     futures = [client.submit(build_image_shard, p, config, str(out), chash, key=f"shard-{p.name}",
                              pure=False, retries=3) for p in plans]
-    markers = []
-    total = sum(len(p.samples) for p in plans)
-    with tqdm(total=total, unit="sample", desc="prepare", disable=not progress) as bar:
-        for fut in as_completed(futures):
-            marker = fut.result()
-            markers.append(marker)
-            bar.update(marker["nsamples"] + len(marker["quarantine"]))
-    return markers
+    return collect_markers(futures, sum(len(p.samples) for p in plans), "prepare", progress,
+                           lambda m: m["nsamples"] + len(m["quarantine"]))
 
 
 def clean_output(out: Path) -> None:
@@ -248,7 +220,9 @@ def _submit_model_stage(client, stage: str, plans: list[ShardPlan], images: dict
                           resources={resource: 1} if resource else None) for p in plans]
 
 
-def _collect(futures, total: int, desc: str, progress: bool, count) -> list[dict]:
+def collect_markers(futures, total: int, desc: str, progress: bool, count) -> list[dict]:
+    """The markers of ``futures`` as their tasks finish, a progress bar of ``total`` samples advanced
+    by ``count(marker)``."""
     from dask.distributed import as_completed
 
     markers = []
@@ -265,7 +239,7 @@ def _stage_markers(out: Path, stage: str, plans: list[ShardPlan], chash: str, im
     made from the images shard that is there now."""
     found = {}
     for p in plans:
-        m = read_marker(marker_path(out, stage, p))
+        m = read_marker(marker_path(out, stage, p.name))
         if m is None or m.get("images_hash") != chash or not _made_from(m, images[p.name]):
             return None
         found[p.name] = m
@@ -329,14 +303,14 @@ def _prepare_locked(source_index, config: dict, out: Path, workers: int, schedul
                 plans_left = [p for p in plans_left if markers[p.name]["shard"]]
                 futures = _submit_model_stage(client, stage, plans_left, markers, config, out, facts[stage], workers)
                 total = sum(markers[p.name]["nsamples"] for p in plans_left)
-                for m in _collect(futures, total, stage, progress, lambda m: m["nsamples"]):
+                for m in collect_markers(futures, total, stage, progress, lambda m: m["nsamples"]):
                     model_markers[stage][m["name"]] = m
             finished = time.perf_counter()  # before the cluster shuts down
     seconds = finished - ready
     remove_temp_files(out)
     stale = []
     for stage in stage_names():  # stages computed by earlier runs stay part of the dataset, if made from these images
-        if stage not in model_markers and any(marker_path(out, stage, p).is_file() for p in plans):
+        if stage not in model_markers and any(marker_path(out, stage, p.name).is_file() for p in plans):
             if found := _stage_markers(out, stage, plans, chash, markers):
                 model_markers[stage] = found
             else:

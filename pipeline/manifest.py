@@ -8,6 +8,7 @@ from collections import Counter
 
 import jsonschema
 
+from pipeline.datasets import DATASETS, dataset_kind
 from pipeline.provenance import code_version
 from pipeline.records import SPLIT_NAMES
 from pipeline.remote import NotRegularFileError, RemoteReadError, check_relative_url, read_url
@@ -47,7 +48,6 @@ class ManifestError(UserError):
     pass
 
 
-VIGOR_PANORAMAS = 105_214
 
 
 def stage_fields(stage: str, markers: list[dict]) -> dict:
@@ -72,8 +72,9 @@ def storage(markers: list[dict], stage_markers: dict[str, list[dict]], written: 
     """Bytes per sample per stage, and the estimate for the full VIGOR (positives only)."""
     stages = {"images": markers, **stage_markers}
     per_stage = {s: sum(m["bytes"] for m in ms) / max(written, 1) for s, ms in stages.items()}
+    vigor = DATASETS["vigor"].full_size
     return {"bytes_per_sample_by_stage": {s: round(v, 1) for s, v in per_stage.items()},
-            "full_vigor_estimate_gb": {s: round(v * VIGOR_PANORAMAS / 1e9, 1) for s, v in per_stage.items()}}
+            "full_vigor_estimate_gb": {s: round(v * vigor / 1e9, 1) for s, v in per_stage.items()}}
 
 
 def image_fields(config: dict) -> dict:
@@ -101,7 +102,7 @@ def build_manifest(config: dict, chash: str, source: dict, markers: list[dict], 
     groups = sorted({s["group"] for s in entries})
     splits = {name: [g for g in groups if _in_split(g, name)] for name in SPLIT_NAMES}
     fields = image_fields(config)
-    if config["dataset"] == "cvfm":
+    if dataset_kind(config["dataset"]).correspondence:
         fields["cvfm.npz"] = CVFM_FIELD
     for stage, ms in stage_markers.items():
         fields.update(stage_fields(stage, ms))
@@ -168,8 +169,16 @@ def read_manifest(url: str, allow_unsafe: bool = False) -> tuple[dict, str]:
     return manifest, hashlib.sha256(raw).hexdigest()
 
 
-def validate(manifest: dict, url: str = "manifest") -> None:
+def manifest_schema() -> dict:
+    """The manifest's JSON schema, its ``dataset`` enum from the dataset descriptions
+    (``pipeline/datasets.py``; a test keeps the published file's enum equal to it)."""
     schema = json.loads(SCHEMA_PATH.read_text())
+    schema["properties"]["dataset"]["enum"] = list(DATASETS)
+    return schema
+
+
+def validate(manifest: dict, url: str = "manifest") -> None:
+    schema = manifest_schema()
     try:
         jsonschema.validate(manifest, schema)
     except jsonschema.ValidationError as err:

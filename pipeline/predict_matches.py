@@ -73,7 +73,7 @@ def check_inputs(manifest_url: str, model_cfg: ModelConfig, opts: PredictOptions
     no images for an online backbone or a depth model, no depth for dense maps."""
     dataset = open_dataset(manifest_url)
     manifest = dataset.manifest
-    if manifest["dataset"] != "cvfm":
+    if not dataset.description.correspondence:
         raise PredictionError(f"{manifest_url}: a {manifest['dataset']!r} dataset, not CVFM (build one with "
                               "`pipeline build-cvfm --stages images,dinov2 --dinov2 DIR`)")
     if opts.policy not in matches.POLICIES:

@@ -15,7 +15,7 @@ from pipeline.jobs import plan_shards
 from pipeline.members import encode_member
 from pipeline.model_stages import model_stage
 from pipeline.records import SPLIT_NAMES, BadInput
-from pipeline.sample_builder import BUILDERS
+from pipeline.sample_builder import builder_for
 from pipeline.shards import tar_bytes
 from pipeline.sources.common import missing_split_lines
 
@@ -27,7 +27,7 @@ def shard_file_bytes(members: float) -> int:
 
 def measure_images(samples, config: dict, count: int) -> dict:
     """Seconds and tar bytes per sample of the images stage on ``count`` evenly sampled inputs."""
-    build = BUILDERS[config["dataset"]]
+    build = builder_for(config["dataset"])
     picked = samples[:: max(len(samples) // max(count, 1), 1)][:count]
     seconds, sizes, failed = [], [], Counter()
     for sample in picked:

@@ -19,6 +19,7 @@ import numpy as np
 
 from pipeline.atomic import write_image_atomic
 from pipeline.dataset import Dataset, open_dataset, read_sample, stored_images
+from pipeline.datasets import dataset_kind
 from pipeline.output_guard import claim_output
 from pipeline.provenance import code_version
 from pipeline.sample_drawing import draw_cvfm, draw_panorama, draw_satellite
@@ -27,7 +28,6 @@ from pipeline.stages.cvfm import decode_field
 from pipeline.svg_plots import svg_histogram
 
 BEV_EXTENT_M = 71.0  # the BEV grid the model sees about the crop centre (FG2's 41 x 41 cells)
-FULL_SIZE = {"vigor": (105214, "VIGOR's 105,214 panoramas"), "cvfm": (32509, "the paper's 32,509 CVFM pairs")}
 # Every string from a dataset is escaped; the policy forbids scripts, frames, forms and anything
 # fetched from elsewhere, in case a string ever slips through: the page shows its own pictures only.
 CSP = ('<meta http-equiv="Content-Security-Policy" content="default-src \'none\'; img-src \'self\' file:; '
@@ -110,7 +110,7 @@ def _thumbnail(dataset: Dataset, row: dict) -> np.ndarray:
     sample = read_sample(dataset, row["key"], row["shard"])
     meta = sample["json"]
     pano, sat = stored_images(sample, dataset)
-    if dataset.kind == "cvfm":
+    if dataset.description.correspondence:
         return draw_cvfm(pano, sat, *decode_field(sample["cvfm.npz"]))
     top = draw_panorama(pano, meta["yaw"])
     panels = [draw_satellite(sat, meta)]
@@ -148,10 +148,10 @@ def build_report(source: str | Dataset, out: str | Path, audit_dir: str | None =
     verdict = ("counts reconcile: input = written + quarantined, and the tables agree" if reconciled
                else "counts do not reconcile")
     parts.append(f'<p class="{"ok" if reconciled else "bad"}" data-check="reconciled">{verdict}</p>')
-    if full := FULL_SIZE.get(manifest["dataset"]):
+    if (kind := dataset_kind(manifest["dataset"])).full_size:
         panoramas = len({r["key"] for r in index if r.get("sat_index", 0) == 0})
-        parts.append(f'<p data-check="full">{panoramas:,} panoramas written: {100 * panoramas / full[0]:.2f} % of '
-                     f"{html.escape(full[1])}</p>")
+        parts.append(f'<p data-check="full">{panoramas:,} panoramas written: {100 * panoramas / kind.full_size:.2f} '
+                     f"% of {html.escape(kind.full_size_text)}</p>")
     if lacking := missing_split_lines(manifest["source"]):
         parts.append('<p class="bad" data-check="partial">Partial download (--allow-partial): split files '
                      f"missing: {html.escape('; '.join(lacking))}</p>")
@@ -250,8 +250,8 @@ def _stages(manifest: dict) -> str:
         rows.append([member, spec["stage"], model_identity(spec, manifest["config"]),
                      str(spec.get("weights_sha256") or "-")[:12],
                      f"{fidelity:.5f}" if fidelity is not None else "-", f"{per_sample.get(member, 0) / 1e3:.1f}"])
-    full = FULL_SIZE.get(manifest["dataset"])
-    estimate = (f"<p>about {total / 1e3:.0f} kB per sample: {total * full[0] / 1e9:.1f} GB for {full[1]}</p>"
-                if full and total else "")
+    kind = dataset_kind(manifest["dataset"])
+    estimate = (f"<p>about {total / 1e3:.0f} kB per sample: {total * kind.full_size / 1e9:.1f} GB for "
+                f"{kind.full_size_text}</p>" if kind.full_size and total else "")
     return "<h2>Stages</h2><p>" + html.escape(", ".join(manifest["stages"])) + "</p>" + _table(
         ["member", "stage", "model", "weights sha256", "cosine to fp32", "kB / sample"], rows, left=3) + estimate

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 from pipeline import source_images
+from pipeline.datasets import dataset_kind
 from pipeline.depth import PRESETS, decode_depth
 from pipeline.members import encode_member
 from pipeline.records import BadInput, QuarantineRow, Sample
@@ -194,4 +195,7 @@ def build_cvfm_members(sample: Sample, config: dict) -> tuple[dict, list[tuple[s
     return row, [*members, ("cvfm.npz", encode_member("cvfm.npz", cvfm.field_arrays(sx, sy, valid)))]
 
 
-BUILDERS = {"vigor": build_members, "dressd": build_members, "cvfm": build_cvfm_members}
+def builder_for(dataset: str):
+    """The sample builder of ``dataset``: a sample's index row and tar members from its inputs (CVFM pairs
+    add the correspondence field)."""
+    return build_cvfm_members if dataset_kind(dataset).correspondence else build_members

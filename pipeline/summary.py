@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pipeline.datasets import dataset_kind
 from pipeline.sources.common import missing_split_lines
 
 
@@ -24,10 +25,10 @@ def format_summary(result, dataset: str) -> str:
         lines += [f"    {r:<{width}}  {n}" for r, n in result.by_reason.items()]
     store = result.info.get("storage")
     if store:
-        vigor = dataset == "vigor"
-        lines.append("  storage per sample" + (", and for the full VIGOR (105,214 panoramas):" if vigor else ":"))
+        kind = dataset_kind(dataset)
+        lines.append("  storage per sample" + (f", and for {kind.full_size_text}:" if kind.full_size else ":"))
         for stage, b in store["bytes_per_sample_by_stage"].items():
-            full = f"   ~{store['full_vigor_estimate_gb'][stage]:.1f} GB" if vigor else ""
+            full = f"   ~{b * kind.full_size / 1e9:.1f} GB" if kind.full_size else ""
             lines.append(f"    {stage:<8} {b / 1e3:9.1f} kB{full}")
     if result.info.get("missing_cities"):
         lines.append(f"  absent cities: {', '.join(result.info['missing_cities'])}")

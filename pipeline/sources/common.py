@@ -51,6 +51,7 @@ class LabelScan:
     root: str
     cross_train: tuple[str, ...]
     cross_test: tuple[str, ...]
+    inputs: int = 0  # inputs the label files count (collect_entries)
     present: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     label_files: dict[str, str] = field(default_factory=dict)
@@ -77,6 +78,41 @@ class LabelScan:
                 "missing_cities": self.missing, "missing_split_files": self.missing_split_files,
                 "missing_splits": missing_protocol_splits(self.present, self.cross_train, self.cross_test),
                 "split_fingerprint": self._fingerprint.hexdigest(), "label_files": self.label_files}
+
+
+@dataclass
+class CityFiles:
+    """What a source found of one present city: its label files ``(role, path, lines, digested)`` in
+    reading order (``digested``: the text the digest covers), the split files it lacks, and whatever the
+    source listed of the city's image folders (handed back with the city's entries)."""
+
+    label_files: list[tuple[str, str, list[str], str]]
+    lacking: list[str]
+    listing: Any = None
+
+
+def read_cities(scan: LabelScan, cities: tuple[str, ...], open_city: Callable[[str], CityFiles | None],
+                parse: Callable[[str, str], tuple[str, str, dict]], quarantine: list, none_found: str, **collect):
+    """The per-city reading loop of every source: yields ``(city, entries, listing)`` per present city.
+
+    ``open_city(city)``: None for an absent city, else its :class:`CityFiles`; ``parse(line, city)``:
+    :func:`collect_entries`'s parser (``collect``: its other options). Label files are recorded in
+    ``scan`` and their inputs counted in ``scan.inputs``. LayoutError(``none_found``) when no city is
+    present."""
+    for city in cities:
+        files = open_city(city)
+        if files is None:
+            scan.missing.append(city)
+            continue
+        scan.present.append(city)
+        scan.lacks(city, files.lacking)
+        label_lines = [scan.add_labels(*label_file) for label_file in files.label_files]
+        entries, counted = collect_entries(city, label_lines, lambda line, c=city: parse(line, c), quarantine,
+                                           **collect)
+        scan.inputs += counted
+        yield city, entries, files.listing
+    if not scan.present:
+        raise LayoutError(none_found)
 
 
 class LabelValueError(ValueError):

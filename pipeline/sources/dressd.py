@@ -12,8 +12,6 @@ corner box, camera pixel) is read by the shard task from ``tl_pos.txt``, not her
 
 from __future__ import annotations
 
-import functools
-
 import fsspec
 
 from pipeline.config_schema import ConfigError
@@ -63,28 +61,29 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
                           f"{', '.join(v + '.txt' for v in SPLIT_FILES.values())}, and <City>/panorama/, "
                           "<City>/depth/North/, <City>/sat_img/<panoid>/ beside it"
                           f"{common.parent_hint(str(root), CITIES, (SPLIT_DIR,))}")
-    samples, quarantine, inputs, accepted = [], [], 0, set()
+    samples, quarantine, accepted = [], [], set()
     scan = common.LabelScan(root, CROSS_AREA_TRAIN, CROSS_AREA_TEST)
-    for city in CITIES:
+
+    def open_city(city: str) -> common.CityFiles | None:
         split_folder = common.join(base, SPLIT_DIR, city)
         if not fs.isdir(split_folder) or not fs.isdir(common.join(base, city, "panorama")):
-            scan.missing.append(city)
-            continue
-        scan.present.append(city)
-        panos = common.file_names(fs, common.join(base, city, "panorama"))
-        sat_dirs = common.file_names(fs, common.join(base, city, "sat_img"))
-        label_lines, lacking = [], []
+            return None
+        label_files, lacking = [], []
         for role, name in SPLIT_FILES.items():
             path = common.join(split_folder, f"{name}.txt")
             if not fs.isfile(path):
                 lacking.append(path)
                 continue
             text = common.read_label_text(fs, path)
-            label_lines.append(scan.add_labels(role, path, text.splitlines(), text))
-        scan.lacks(city, lacking)
-        entries, counted = common.collect_entries(city, label_lines, functools.partial(_parse_entry, city=city),
-                                                  quarantine, accept, accepted, must_agree=("shift",))
-        inputs += counted
+            label_files.append((role, path, text.splitlines(), text))
+        return common.CityFiles(label_files, lacking, (common.file_names(fs, common.join(base, city, "panorama")),
+                                                       common.file_names(fs, common.join(base, city, "sat_img"))))
+
+    none_found = (f"{root}: none of the DReSS-D cities {', '.join(CITIES)} has a split folder under {SPLIT_DIR}/ "
+                  "and images under <root>/<City>/panorama/")
+    for city, entries, (panos, sat_dirs) in common.read_cities(scan, CITIES, open_city, _parse_entry, quarantine,
+                                                               none_found, accept=accept, accepted=accepted,
+                                                               must_agree=("shift",)):
         for panoid, e in entries.items():
             key = f"{city}_{panoid}"
             sat_dir = common.join(base, city, "sat_img", panoid)
@@ -105,13 +104,10 @@ def read_dressd(root: str, val_fraction: float = 0.2, split_seed: int = 0,
                 extra={"tl_pos": f"{sat_dir}/tl_pos.txt",
                        "depth": common.join(base, city, "depth", "North", depth_name(e["pano"])),
                        "rands": e["rands"], "camera_height_m": float(e["parts"][4])}))
-    if not scan.present:
-        raise common.LayoutError(f"{root}: none of the DReSS-D cities {', '.join(CITIES)} has a split folder "
-                          f"under {SPLIT_DIR}/ and images under <root>/<City>/panorama/")
     info = scan.info(common.join(base, SPLIT_DIR))
     if accept is not None:
         info["accept_list_unmatched"] = sorted(accept - accepted)
-    return common.SourceIndex(samples, quarantine, inputs, info)
+    return common.SourceIndex(samples, quarantine, scan.inputs, info)
 
 
 def read(root: str, config: dict, accept: set[str] | None = None) -> common.SourceIndex:

@@ -10,18 +10,19 @@ import fsspec
 
 from pipeline.records import QuarantineRow, Sample
 from pipeline.sources.common import (
+    CityFiles,
     LabelScan,
     LayoutError,
     Source,
     SourceIndex,
     check_lat_lon,
-    collect_entries,
     file_names,
     finite_values,
     join,
     missing_file,
     parent_hint,
     protocol_roles,
+    read_cities,
     read_label_text,
 )
 from pipeline.sources.vigor_tiles import TileGrid
@@ -89,7 +90,8 @@ def parse_label_line(line: str):
     return pano, sats
 
 
-def _parse_entry(line: str) -> tuple[str, str, dict]:
+def _parse_entry(line: str, city: str) -> tuple[str, str, dict]:
+    """:func:`read_cities`'s parser (VIGOR's names do not hold the city)."""
     pano, sat_list = parse_label_line(line)
     return pano, pano.split(",")[0], {"sats": sat_list}
 
@@ -103,21 +105,23 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
     quarantine: list[QuarantineRow] = []
     inputs = 0
     scan = LabelScan(root, CROSS_AREA_TRAIN, CROSS_AREA_TEST)
-    for city in CITIES:
+
+    def open_city(city: str) -> CityFiles | None:
         city_folder = join(folder, city)
         files = {role: read_label_file(fs, city_folder, name) for role, name in LABEL_FILES.items()}
         if not any(files.values()) or not fs.isdir(join(base, city, "panorama")):
-            scan.missing.append(city)
-            continue
-        scan.present.append(city)
-        scan.lacks(city, [join(city_folder, f"{LABEL_FILES[role]}.txt") for role, f in files.items() if f is None])
-        panos = file_names(fs, join(base, city, "panorama"))
+            return None
         sats = file_names(fs, join(base, city, "satellite"))
-        grid = TileGrid(sats) if mosaic_extent_m else None
-        label_lines = [scan.add_labels(role, *files[role], "\n".join(files[role][1]))
-                       for role in ("train", "test", "all") if files[role] is not None]
-        entries, counted = collect_entries(city, label_lines, _parse_entry, quarantine)
-        inputs += counted
+        return CityFiles([(role, *files[role], "\n".join(files[role][1])) for role in ("train", "test", "all")
+                          if files[role] is not None],
+                         [join(city_folder, f"{LABEL_FILES[role]}.txt") for role, f in files.items() if f is None],
+                         (file_names(fs, join(base, city, "panorama")), sats,
+                          TileGrid(sats) if mosaic_extent_m else None))
+
+    none_found = (f"{root}: none of the VIGOR cities {', '.join(CITIES)} has labels under {folder} and images "
+                  "under <root>/<City>/panorama/")
+    for city, entries, (panos, sats, grid) in read_cities(scan, CITIES, open_city, _parse_entry, quarantine,
+                                                         none_found):
         for panoid, entry in entries.items():
             key = f"{city}_{panoid}"
             roles = protocol_roles(key, city, entry.get("same_area", ""), bool(entry.get("cross_area")),
@@ -145,10 +149,7 @@ def read_vigor(root: str, labels: str = "auto", semi_positives: bool = False,
                     src_gsd=geometry.VIGOR_GSD[city], yaw=0.0, roles=roles, source=entry["source"],
                     sat_index=k, extra=extra))
             inputs += (min(len(entry["sats"]), 4) - 1) if semi_positives else 0
-    if not scan.present:
-        raise LayoutError(f"{root}: none of the VIGOR cities {', '.join(CITIES)} has labels under "
-                          f"{folder} and images under <root>/<City>/panorama/")
-    return SourceIndex(samples, quarantine, inputs, scan.info(folder))
+    return SourceIndex(samples, quarantine, scan.inputs + inputs, scan.info(folder))
 
 
 def read(root: str, config: dict, accept: set[str] | None = None) -> SourceIndex:
