@@ -17,8 +17,9 @@ from pathlib import Path
 import torch
 
 from pipeline import models
+from pipeline.commits import commit, shard_path
 from pipeline.members import decode_member, encode_member
-from pipeline.shards import PartWriter, iter_samples, tar_bytes, write_json_atomic
+from pipeline.shards import PartWriter, iter_samples, tar_bytes
 
 
 def configure_torch(config: dict, workers: int) -> tuple[str, str]:
@@ -70,7 +71,7 @@ def build_model_shard(name: str, group: str, stage: str, config: dict, out: str,
     out_dir = Path(out)
     device, dtype = configure_torch(config, workers)
     cap = int(config["shard_bytes"])
-    writer = PartWriter(out_dir, f"shards/{stage}/{group}/{name}.tar", cap)
+    writer = PartWriter(out_dir, shard_path(stage, group, name), cap)
     per_part = max(1, cap // max(spec.stored_bytes(config)[0], 1))
     missing, quarantine, sizes, stats, seen = [], [], {}, {}, 0
     samples = read_stored_images([out_dir / url for url in facts["images_parts"]])
@@ -92,10 +93,8 @@ def build_model_shard(name: str, group: str, stage: str, config: dict, out: str,
                 sizes[ext] = sizes.get(ext, 0) + len(data)
             writer.place(tar_bytes([len(d) for _, d in members]))
             writer.add(members)
-    marker = {"name": name, "group": group, "stage": stage, "nsamples": seen - len(missing),
-              "config_hash": facts["hash"], "images_hash": facts["images_hash"], "missing_keys": missing,
-              "quarantine": quarantine, "bytes_by_member": sizes, "stats": stats, "device": device,
-              **{k: facts[k] for k in ("section", "weights", "weights_sha256", "model_config", "images_sha256")},
-              **writer.close()}
-    write_json_atomic(out_dir / "_commits" / stage / f"{name}.json", marker)
-    return marker
+    return commit(out_dir, stage, name, group, seen - len(missing), facts["hash"], {
+        "images_hash": facts["images_hash"], "missing_keys": missing, "quarantine": quarantine,
+        "bytes_by_member": sizes, "stats": stats, "device": device,
+        **{k: facts[k] for k in ("section", "weights", "weights_sha256", "model_config", "images_sha256")}},
+        writer.close())
