@@ -2,8 +2,8 @@
 and the wheel records the commit it was built from.
 
 The checkout keeps configs/ and manifests/ at the top, where users look for them; the wheel carries
-them under ``pipeline/_data/`` (``pipeline/resources.py`` finds either). ``pipeline/_build.json``
-holds the commit (``pipeline/provenance.py``), since an installed wheel has no repository to ask.
+them under ``pipeline/_data/`` (``pipeline/settings/resources.py`` finds either). ``pipeline/_build.json``
+holds the commit (``pipeline/storage/provenance.py``), since an installed wheel has no repository to ask.
 """
 
 import json
@@ -20,7 +20,7 @@ class BuildWithCommit(build_py):
     def run(self):
         super().run()
         sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from pipeline.provenance import git_commit
+        from pipeline.storage.provenance import git_commit
 
         target = Path(self.build_lib) / "pipeline" / "_build.json"
         target.write_text(json.dumps({"commit": git_commit(Path(__file__).resolve().parent / "pipeline")}))

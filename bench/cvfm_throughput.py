@@ -18,11 +18,12 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import synth_world
-from pipeline.config import load_config
-from pipeline.depth import PRESETS, decode_depth
-from pipeline.jobs import prepare
-from pipeline.sources import read_source
+from pipeline.prepare.job import prepare
+from pipeline.prepare.source_images import decode_depth
+from pipeline.prepare.sources import read_source
+from pipeline.settings.config import load_config
 from pipeline.stages.cvfm import correspondence_field, depth_grid
+from pipeline.storage.depth import PRESETS
 from viewbridge import geometry
 
 

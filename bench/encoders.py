@@ -19,10 +19,10 @@ import cv2
 import numpy as np
 
 from bench.common import parse_args, synth_world
-from pipeline.config import load_config
-from pipeline.jobs import prepare
-from pipeline.members import decode_member
-from pipeline.sources.vigor import read_vigor
+from pipeline.prepare.job import prepare
+from pipeline.prepare.sources.vigor import read_vigor
+from pipeline.settings.config import load_config
+from pipeline.storage.members import decode_member
 
 SAT_SETTINGS = {
     "png level 1": (".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]),

@@ -27,9 +27,9 @@ from transformers import Dinov2Config, Dinov2Model
 
 from bench.common import parse_args, served, synth_world
 from bench.stream_throughput import pinned_seconds, rate
-from pipeline.config import load_config
-from pipeline.jobs import prepare
-from pipeline.sources.vigor import read_vigor
+from pipeline.prepare.job import prepare
+from pipeline.prepare.sources.vigor import read_vigor
+from pipeline.settings.config import load_config
 from pipeline.stream import open_stream
 from viewbridge.batch import batch_to
 

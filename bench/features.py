@@ -22,9 +22,9 @@ import numpy as np
 import torch
 from transformers import Dinov2Config, Dinov2Model
 
-from pipeline import models
-from pipeline.members import encode_member
+from pipeline.model_stages import models
 from pipeline.stages import features
+from pipeline.storage.members import encode_member
 from pipeline.synth.vigor_layout import write_vigor_world
 
 

@@ -1,4 +1,4 @@
-"""Shard reads over HTTP from 127.0.0.1, side by side in one run: ``pipeline.remote.read_url`` (the
+"""Shard reads over HTTP from 127.0.0.1, side by side in one run: ``pipeline.storage.remote.read_url`` (the
 standard library's client under the network policy: timeout, retries, short-body check), the fsspec /
 aiohttp streamed read it replaced (``block_size=0``, as before issue 23), and the same files from local
 disk (the floor). Files of random bytes, read whole, as the stream fetches a shard.
@@ -16,7 +16,7 @@ from pathlib import Path
 import fsspec
 
 from bench.common import served
-from pipeline.remote import read_url
+from pipeline.storage.remote import read_url
 
 
 def fsspec_read(url: str) -> bytes:

@@ -17,12 +17,12 @@ from pathlib import Path
 
 import torch
 
-from pipeline.config import load_config
-from pipeline.jobs import prepare
-from pipeline.models import make_tiny_models
-from pipeline.sources.vigor import read_vigor
+from pipeline.commands.training import run_evaluate, run_train, train_config
+from pipeline.model_stages.models import make_tiny_models
+from pipeline.prepare.job import prepare
+from pipeline.prepare.sources.vigor import read_vigor
+from pipeline.settings.config import load_config
 from pipeline.synth.vigor_layout import write_vigor_world
-from pipeline.training import run_evaluate, run_train, train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 WORLD = ("shard_size=16", "pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3",

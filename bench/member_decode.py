@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import simplejpeg
 
-from pipeline.members import decode_member, image_shape
+from pipeline.storage.members import decode_member, image_shape
 
 
 def per_call_us(fn, number: int = 20000) -> float:

@@ -17,7 +17,7 @@ import time
 import torch
 from transformers import Dinov2Config, Dinov2Model
 
-from pipeline.training import train_config
+from pipeline.commands.training import train_config
 from viewbridge import geometry
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.viewbridge import ViewBridge

@@ -12,10 +12,10 @@ import time
 from pathlib import Path
 
 from bench.common import parse_args, synth_world
-from pipeline.config import load_config
-from pipeline.jobs import prepare
-from pipeline.sample_builder import build_members
-from pipeline.sources.vigor import read_vigor
+from pipeline.prepare.job import prepare
+from pipeline.prepare.sample_builder import build_members
+from pipeline.prepare.sources.vigor import read_vigor
+from pipeline.settings.config import load_config
 
 
 def floor(samples, config) -> float:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from pipeline.sources.vigor import read_vigor
+from pipeline.prepare.sources.vigor import read_vigor
 from pipeline.stages.satellite import gsd_crop
 from viewbridge import geometry
 

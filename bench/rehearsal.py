@@ -21,10 +21,10 @@ from pathlib import Path
 import torch
 
 from bench.common import parse_args, synth_world
-from pipeline.config import load_config
-from pipeline.jobs import prepare
-from pipeline.preflight import preflight
-from pipeline.sources.vigor import read_vigor
+from pipeline.commands.preflight import preflight
+from pipeline.prepare.job import prepare
+from pipeline.prepare.sources.vigor import read_vigor
+from pipeline.settings.config import load_config
 
 WORKERS = 2
 
@@ -44,7 +44,7 @@ def saved_models(folder: Path) -> dict[str, Path]:
     """Random models of the real architectures' shapes, saved by transformers."""
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config, Dinov2Model
 
-    from pipeline.models import v2_out_indices
+    from pipeline.model_stages.models import v2_out_indices
 
     torch.manual_seed(0)
     shapes = {"vits": dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, intermediate_size=1536),

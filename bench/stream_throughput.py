@@ -25,10 +25,10 @@ from transformers import Dinov2Config, Dinov2Model
 
 from bench.common import parse_args, served, synth_world
 from bench.raw_baseline import raw_loader
-from pipeline.config import load_config
-from pipeline.jobs import prepare
-from pipeline.members import decode_image_into, decode_member, image_shape
-from pipeline.sources.vigor import read_vigor
+from pipeline.prepare.job import prepare
+from pipeline.prepare.sources.vigor import read_vigor
+from pipeline.settings.config import load_config
+from pipeline.storage.members import decode_image_into, decode_member, image_shape
 from pipeline.stream import open_stream
 
 BATCH = 16

@@ -1,5 +1,5 @@
 """CPU training step of a small config with glibc's default allocator against the trainer's
-`keep_freed_memory` (pipeline/allocator.py), alternated in fresh processes in one run.
+`keep_freed_memory` (pipeline/settings/allocator.py), alternated in fresh processes in one run.
 
     .venv/bin/python bench/train_step.py [--config configs/train/wide.yaml] [--rounds 3] [--steps 40]
 
@@ -34,8 +34,8 @@ def _batch(b: int) -> dict:
 
 def measure(config: str, steps: int, keep: bool, threads: int) -> dict:
     """Seconds and minor page faults per training step in this process."""
-    from pipeline.allocator import keep_freed_memory
-    from pipeline.training import train_config
+    from pipeline.commands.training import train_config
+    from pipeline.settings.allocator import keep_freed_memory
     from viewbridge.model.config import ModelConfig
     from viewbridge.model.viewbridge import ViewBridge
     from viewbridge.train import TrainConfig, train_step

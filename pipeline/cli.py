@@ -6,9 +6,9 @@ import sys
 
 import click
 
-from pipeline.console import configure, progress, say, verbosity
-from pipeline.datasets import LAYOUTS, PREPARE_DATASETS
-from pipeline.provenance import package_version
+from pipeline.settings.console import configure, progress, say, verbosity
+from pipeline.settings.datasets import LAYOUTS, PREPARE_DATASETS
+from pipeline.storage.provenance import package_version
 
 EXIT_CODES = ("Exit codes: 0 done; 1 a user error (one line on stderr saying what and where); 2 a usage error "
               "(a wrong option); 70 an internal error, a bug (one line; the traceback with -v); 130 interrupted.")
@@ -22,7 +22,7 @@ ALLOW_PARTIAL = click.option(
 
 def show_version(ctx: click.Context, _param, value: bool) -> None:
     if value and not ctx.resilient_parsing:
-        from pipeline.provenance import code_version, commit
+        from pipeline.storage.provenance import code_version, commit
 
         click.echo(f"pipeline {code_version()} (viewbridge {package_version()}, commit {commit() or 'unknown'})")
         ctx.exit()
@@ -120,10 +120,10 @@ def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str |
             no_progress: bool = False, accept: set[str] | None = None, dry_run: bool = False,
             allow_partial: bool = False, retry_quarantined: bool = True) -> None:
     """Shared body of `prepare` and `build-cvfm`: config, source, the Dask job, the summary."""
-    from pipeline.config import load_config
-    from pipeline.jobs import prepare as run_prepare
-    from pipeline.sources import read_source
-    from pipeline.summary import format_summary, no_manifest_line
+    from pipeline.commands.summary import format_summary, no_manifest_line
+    from pipeline.prepare.job import prepare as run_prepare
+    from pipeline.prepare.sources import read_source
+    from pipeline.settings.config import load_config
 
     config = load_config(dataset, config_path, overrides)
     if max_error_rate is not None:
@@ -137,7 +137,7 @@ def run_job(*, dataset: str, root: str, out: str, workers: int, scheduler: str |
             config[stage]["weights"] = path
     source = read_source(dataset, root, config, accept)
     if dry_run:
-        from pipeline.preflight import format_plan, preflight
+        from pipeline.commands.preflight import format_plan, preflight
 
         say(format_plan(preflight(source, config, stage_list, workers)))
         return
@@ -215,7 +215,7 @@ def build_cvfm(root, out, max_distance, valid_distance, accept_list, fields_only
 @click.option("--thumbnails", default=8, show_default=True, help="Sampled samples to draw (their shards are read).")
 def report(manifest: str, out: str, audit_dir: str | None, thumbnails: int) -> None:
     """One self-contained HTML page about a prepared dataset (VIGOR, DReSS-D or CVFM manifest)."""
-    from pipeline.report import build_report
+    from pipeline.commands.report import build_report
 
     page = build_report(manifest, out, audit_dir, thumbnails)
     say(f"report: {page} (open it in a browser)")
@@ -234,7 +234,7 @@ def audit_labels_cmd(root: str, dataset: str, labels: str, out: str) -> None:
     """Re-derive labels from the file names' coordinates and compare: VIGOR's deltas, DReSS-D's cameras."""
     from pathlib import Path
 
-    from pipeline.audit_labels import audit_layout, format_table, write_outputs
+    from pipeline.commands.audit_labels import audit_layout, format_table, write_outputs
 
     audit = audit_layout(dataset, root, labels)
     say(format_table(audit))
@@ -247,7 +247,7 @@ def audit_labels_cmd(root: str, dataset: str, labels: str, out: str) -> None:
 @click.option("--no-decode", is_flag=True, help="Check sizes and checksums only.")
 def verify(manifest: str, no_decode: bool) -> None:
     """Check a dataset's checksums, counts, schema, and that every sample decodes."""
-    from pipeline.verify import verify as run_verify
+    from pipeline.commands.verify import verify as run_verify
 
     report = run_verify(manifest, decode=not no_decode, progress=progress())
     stages = ", ".join(f"{stage} {n}" for stage, n in report.stages.items())
@@ -268,8 +268,8 @@ def verify(manifest: str, no_decode: bool) -> None:
 def inspect(manifest: str, key: str | None, out_png: str, matches: str | None) -> None:
     """Draw one sample: panorama with compass marks, satellite crop with camera and north;
     for CVFM, the ground pixels projected onto the satellite image (and matches, if given)."""
-    from pipeline.dataset import open_dataset
-    from pipeline.inspect_sample import inspect_cvfm, inspect_images
+    from pipeline.commands.inspect_sample import inspect_cvfm, inspect_images
+    from pipeline.storage.dataset import open_dataset
 
     dataset = open_dataset(manifest)
     key = key or dataset.table("index", columns=["key"])["key"][0].as_py()
@@ -289,7 +289,7 @@ def demo(out: str, panoramas: int, workers: int) -> None:
     """Synthesize a world, prepare it, verify it, and draw a sample (the main job, end to end)."""
     from pathlib import Path
 
-    from pipeline.demo import run_demo
+    from pipeline.commands.demo import run_demo
 
     run_demo(Path(out), panoramas, workers)
 
@@ -299,7 +299,7 @@ def demo(out: str, panoramas: int, workers: int) -> None:
 @click.option("--to", "dest", required=True, help="Destination folder URL (s3://, gs://, file://, ...).")
 def publish(manifest: str, dest: str) -> None:
     """Upload a dataset, verify every shard at the destination, and write the manifest last."""
-    from pipeline.publish import publish as run_publish
+    from pipeline.commands.publish import publish as run_publish
 
     info = run_publish(manifest, dest)
     say(f"publish: {info['shards']} shards ({info['reused']} already there), {info['bytes'] / 1e6:.1f} MB "
@@ -316,7 +316,7 @@ def models() -> None:
 @click.option("--seed", default=0, show_default=True, help="Seed of the random initialisation.")
 def models_tiny(out: str, seed: int) -> None:
     """Write tiny random-initialised DINOv2 and Depth Anything V2 folders (for tests and demos)."""
-    from pipeline.models import make_tiny_models
+    from pipeline.model_stages.models import make_tiny_models
 
     for name, path in make_tiny_models(out, seed).items():
         say(f"{name}: {path}")
@@ -336,7 +336,7 @@ def models_tiny(out: str, seed: int) -> None:
               help="Write method,n_matches,pct_5px,pct_10px,pct_15px,valid,recall_15px,predictions.")
 def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -> None:
     """Score matches on CVFM: % correct within 5/10/15 satellite px, and Valid (paper Tab. 3)."""
-    from pipeline.evaluate_matches import TOPK_TABLE, evaluate, format_table, write_csv
+    from pipeline.commands.evaluate_matches import TOPK_TABLE, evaluate, format_table, write_csv
 
     if not matches and not dense:
         raise click.UsageError("give --matches and/or --dense")
@@ -376,7 +376,7 @@ def evaluate_matches(manifest, matches, dense, n_matches, topk_table, out_csv) -
 def predict_matches_cmd(manifest, checkpoint, out_path, n_matches, policy, ransac, keys, dinov2_path, dense,
                         depth_path, ground_depth, depth_convention, max_depth_m, batch_size, no_progress) -> None:
     """A trained model's matches on CVFM pairs: sparse top-N (paper Tab. 3) or dense maps (supplementary)."""
-    from pipeline.predict_matches import PredictOptions, predict, write_dense, write_sparse
+    from pipeline.commands.predict_matches import PredictOptions, predict, write_dense, write_sparse
 
     opts = PredictOptions(n_matches=n_matches, policy=policy, ransac=ransac, keys=tuple(keys), dinov2=dinov2_path,
                           dense=dense, depth_model=depth_path, ground_depth=ground_depth,
@@ -427,7 +427,7 @@ def online_backbone(overrides: tuple[str, ...], dinov2_path: str | None) -> tupl
 def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant, allow_other_dataset,
               approximate_roll) -> None:
     """Train ViewBridge from streamed shards (DDP under torchrun; exact resume from OUT/last.pt)."""
-    from pipeline.training import run_train, train_config
+    from pipeline.commands.training import run_train, train_config
 
     cfg = train_config(config_path, (*VARIANTS[variant], *online_backbone(overrides, dinov2_path)))
     metrics = run_train(manifest, split, cfg, out, log=click.echo, allow_other_dataset=allow_other_dataset,
@@ -460,7 +460,7 @@ def train_cmd(manifest, split, config_path, overrides, out, dinov2_path, variant
 def evaluate_cmd(manifest, split, checkpoint, orientation, ransac, config_path, overrides, out_csv,
                  out_dir, dinov2_path, approximate_roll) -> None:
     """Localization errors (metres, degrees), mean and median, in the layout of the paper's tables."""
-    from pipeline.training import evaluate_protocols, format_results, train_config, write_results_csv
+    from pipeline.commands.training import evaluate_protocols, format_results, train_config, write_results_csv
 
     cfg = train_config(config_path, online_backbone(overrides, dinov2_path))
     rows = evaluate_protocols(manifest, split, checkpoint, orientation, ransac, cfg, out_dir, approximate_roll)
@@ -483,8 +483,8 @@ def config_show(name: str, resolved: bool) -> None:
     comments that say what each key means, then each file it extends."""
     import yaml
 
-    from pipeline.config import config_chain, read_config_file
-    from pipeline.config_schema import ConfigError
+    from pipeline.settings.config import config_chain, read_config_file
+    from pipeline.settings.config_schema import ConfigError
 
     try:
         chain = config_chain(name)  # a dataset config (vigor is the dataset's; train/vigor the trainer's)

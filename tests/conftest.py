@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.config import load_config
-from pipeline.jobs import prepare
-from pipeline.sources import vigor
-from pipeline.sources.vigor import read_vigor
+from pipeline.prepare.job import prepare
+from pipeline.prepare.sources import vigor
+from pipeline.prepare.sources.vigor import read_vigor
+from pipeline.settings.config import load_config
 from pipeline.synth.vigor_layout import write_vigor_world
 
 
@@ -129,7 +129,7 @@ MODEL_SMALL = ("dinov2.pano_input=[126,252]", "dinov2.sat_input=[126,126]", "hei
 
 @pytest.fixture(scope="session")
 def tiny_models(tmp_path_factory) -> dict:
-    from pipeline.models import make_tiny_models
+    from pipeline.model_stages.models import make_tiny_models
 
     return {k: str(v) for k, v in make_tiny_models(tmp_path_factory.mktemp("models")).items()}
 
@@ -165,7 +165,7 @@ def wide_model(learning_dataset, tmp_path_factory) -> Path:
     4 minutes on 2 cores): the trained model of the learning test and of the CVFM matching tests."""
     import torch
 
-    from pipeline.training import run_train, train_config
+    from pipeline.commands.training import run_train, train_config
 
     torch.set_num_threads(2)
     out = tmp_path_factory.mktemp("wide")
@@ -180,7 +180,7 @@ def dressd_world(tmp_path_factory) -> Path:
 
 
 def run_source(dataset: str, root: Path, out: Path, *overrides: str, accept=None, **kw):
-    from pipeline.sources import read_source
+    from pipeline.prepare.sources import read_source
 
     config = load_config(dataset, overrides=overrides)
     return prepare(read_source(dataset, str(root), config, accept), config, out, workers=2,

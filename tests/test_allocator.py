@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.allocator import glibc_mallopt
+from pipeline.settings.allocator import glibc_mallopt
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -14,7 +14,7 @@ PROBE = """
 import resource, sys
 import numpy as np
 if sys.argv[1] == "keep":
-    from pipeline.allocator import keep_freed_memory
+    from pipeline.settings.allocator import keep_freed_memory
     assert keep_freed_memory()
 sizes = [3 << 20, 5 << 20, 9 << 20, 2 << 20]  # a training step's mix of a few MB each
 for s in sizes:

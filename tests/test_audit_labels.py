@@ -9,7 +9,7 @@ import cv2
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.audit_labels import audit_labels
+from pipeline.commands.audit_labels import audit_labels
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 LABELS = "splits__corrected"
@@ -57,7 +57,7 @@ def test_planted_errors_are_reported_exactly(vigor_world, tmp_path):
 def test_dressd_cameras_against_their_tile_centres(dressd_world, tmp_path):
     """Synthetic DReSS-D tiles are centred on their cameras (as Slice-Loc assumes): every pair within a
     pixel. A tile box moved 40 px east is reported with that distance, through the CLI."""
-    from pipeline.audit_labels import audit_dressd
+    from pipeline.commands.audit_labels import audit_dressd
 
     clean = audit_dressd(str(dressd_world))
     assert clean.rows and not clean.malformed and max(r["diff_px"] for r in clean.rows) < 1.0

@@ -65,7 +65,7 @@ def test_usage_errors_exit_2_and_weights_for_a_stage_not_run_are_refused(tmp_pat
 def test_an_internal_error_exits_70_with_one_line_and_the_traceback_only_under_v(tmp_path, verbose):
     """A bug (here an exception that is no UserError, injected into a command) is not a user error."""
     argv = ["pipeline", *(["-v"] if verbose else []), "verify", str(tmp_path / "m.json")]
-    script = ("import sys, pipeline.cli as cli, pipeline.verify as v\n"
+    script = ("import sys, pipeline.cli as cli, pipeline.commands.verify as v\n"
               "def broken(*a, **k):\n    raise KeyError('index_row')\n"
               "v.verify = broken\n"
               f"sys.argv = {argv!r}\n"
@@ -103,8 +103,8 @@ def test_help_documents_the_exit_codes_and_every_option_has_help():
 
 
 def test_configs_by_name_or_path(tmp_path):
-    from pipeline.config import load_config
-    from pipeline.training import train_config
+    from pipeline.commands.training import train_config
+    from pipeline.settings.config import load_config
 
     assert load_config("vigor", "vigor-fg2")["sat"]["fit"] == "tile"
     assert train_config("tiny", ())["model"]["d_model"] == train_config("train/tiny", ())["model"]["d_model"] == 32

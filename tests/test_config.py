@@ -2,7 +2,7 @@
 
 import pytest
 
-from pipeline.config import ConfigError, load_config
+from pipeline.settings.config import ConfigError, load_config
 
 
 def test_overrides_parse_numbers_lists_and_strings():
@@ -70,7 +70,7 @@ def test_the_cli_refuses_a_bad_value_in_one_line_before_any_work(tmp_path):
 
 
 def test_every_shipped_config_passes_the_schema():
-    from pipeline.config import CONFIG_DIR
+    from pipeline.settings.config import CONFIG_DIR
 
     for path in sorted(CONFIG_DIR.glob("train/*.yaml")):
         assert load_config("train/vigor", str(path))["model"], path

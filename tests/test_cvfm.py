@@ -14,9 +14,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.members import decode_member
-from pipeline.shards import iter_samples
 from pipeline.stages.cvfm import correspondence_field, decode_field, depth_grid
+from pipeline.storage.members import decode_member
+from pipeline.storage.shards import iter_samples
 from tests.conftest import run_source
 from viewbridge import geometry
 
@@ -342,7 +342,7 @@ def test_split_files_that_shift_one_panorama_differently_are_quarantined(dressd_
     """A panorama whose same-area line and cross-area line give different x_rand / y_rand: which shift
     is its truth cannot be told, so it is quarantined naming both lines; a different o_rand alone (not
     applied) is not a conflict; the counts still add up."""
-    from pipeline.sources.dressd import read_dressd
+    from pipeline.prepare.sources.dressd import read_dressd
 
     root = tmp_path / "world"
     shutil.copytree(dressd_world, root)

@@ -1,4 +1,4 @@
-"""Dataset differences live in one description per dataset (pipeline/datasets.py): the sources, the
+"""Dataset differences live in one description per dataset (pipeline/settings/datasets.py): the sources, the
 builders, the CLI's choices, the manifest schema's enum and the full sizes are read from it."""
 
 from __future__ import annotations
@@ -8,16 +8,23 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from pipeline import datasets
-from pipeline.audit_labels import AUDITS
 from pipeline.cli import main
-from pipeline.config import load_config
-from pipeline.datasets import DATASETS, LAYOUTS, PREPARE_DATASETS, DatasetKind, UnknownDatasetError, dataset_kind
-from pipeline.manifest import manifest_schema
-from pipeline.resources import SCHEMA_PATH
-from pipeline.sample_builder import build_cvfm_members, build_members, builder_for
-from pipeline.sources import SOURCES, LayoutError, read_source, source_of
-from pipeline.summary import format_summary
+from pipeline.commands.audit_labels import AUDITS
+from pipeline.commands.summary import format_summary
+from pipeline.prepare.sample_builder import build_cvfm_members, build_members, builder_for
+from pipeline.prepare.sources import SOURCES, LayoutError, read_source, source_of
+from pipeline.settings import datasets
+from pipeline.settings.config import load_config
+from pipeline.settings.datasets import (
+    DATASETS,
+    LAYOUTS,
+    PREPARE_DATASETS,
+    DatasetKind,
+    UnknownDatasetError,
+    dataset_kind,
+)
+from pipeline.settings.resources import SCHEMA_PATH
+from pipeline.storage.manifest import manifest_schema
 from pipeline.synth import WRITERS
 
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.manifest import ManifestError, load_manifest
-from pipeline.remote import ShardChecksumError, UnsafeManifestError, fetch_verified
+from pipeline.commands.verify import verify
+from pipeline.storage.manifest import ManifestError, load_manifest
+from pipeline.storage.remote import ShardChecksumError, UnsafeManifestError, fetch_verified
 from pipeline.stream import StreamError, open_stream
-from pipeline.verify import verify
 
 
 class _Logged(SimpleHTTPRequestHandler):
@@ -161,9 +161,9 @@ def test_each_reader_fetches_the_manifest_and_the_index_once(served, tmp_path):
 
     import pyarrow.parquet as pq
 
-    from pipeline.dataset import open_dataset
-    from pipeline.report import build_report
-    from pipeline.training import plot_samples
+    from pipeline.commands.report import build_report
+    from pipeline.commands.training import plot_samples
+    from pipeline.storage.dataset import open_dataset
 
     root, base = served
     url = f"{base}/data/manifest.json"

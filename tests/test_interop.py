@@ -5,8 +5,8 @@ import shutil
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.interop import shard_urls, webdataset_pipeline
-from pipeline.remote import ShardChecksumError
+from pipeline.storage.remote import ShardChecksumError
+from pipeline.stream.interop import shard_urls, webdataset_pipeline
 
 
 def test_a_webdataset_pipeline_yields_every_sample_of_the_split_once(small_dataset):

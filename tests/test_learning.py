@@ -10,7 +10,7 @@ this world (seed 0); 0.42 / 0.67 and 0.28 / 0.50 on world seeds 1 and 2 (BENCHMA
 
 import pytest
 
-from pipeline.training import run_evaluate, train_config
+from pipeline.commands.training import run_evaluate, train_config
 from tests.conftest import WIDE
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("learning")]  # one worker builds the wide model

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import simplejpeg
 
-from pipeline.members import MemberError, decode_image_into, decode_member, encode_member, image_shape
-from pipeline.members.headers import jpeg_size, png_size
+from pipeline.storage.members import MemberError, decode_image_into, decode_member, encode_member, image_shape
+from pipeline.storage.members.headers import jpeg_size, png_size
 
 
 @pytest.mark.parametrize("array", [np.arange(12, dtype=np.float16).reshape(3, 4), np.array(2.5),
@@ -125,7 +125,7 @@ def test_an_npz_that_declares_more_than_it_holds_is_refused_unallocated():
     import tracemalloc
     import zipfile
 
-    from pipeline.members import MemberError, read_npz
+    from pipeline.storage.members import MemberError, read_npz
 
     lying = io.BytesIO()
     with zipfile.ZipFile(lying, "w", zipfile.ZIP_DEFLATED) as z:
@@ -150,11 +150,11 @@ def test_an_npz_that_declares_more_than_it_holds_is_refused_unallocated():
 
 
 def test_a_lying_prediction_file_is_refused_by_the_dense_loader(tmp_path):
-    """--dense and --ground-depth files (pipeline.evaluate_matches.load_dense) are read the same way."""
+    """--dense and --ground-depth files (pipeline.commands.evaluate_matches.load_dense) are read the same way."""
     import zipfile
 
-    from pipeline.match_files import load_dense
-    from pipeline.members import MemberError
+    from pipeline.storage.match_files import load_dense
+    from pipeline.storage.members import MemberError
 
     bomb = tmp_path / "dense.npz"
     with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:

@@ -12,12 +12,12 @@ import pytest
 import torch
 from transformers import AutoModel
 
-from pipeline.members import decode_member
-from pipeline.models import ModelError, check_depth_anything
-from pipeline.shards import iter_samples
+from pipeline.commands.verify import verify
+from pipeline.model_stages.models import ModelError, check_depth_anything
 from pipeline.stages import features
 from pipeline.stages.height import inverse_depth_to_height, layer_index, valid_mask
-from pipeline.verify import verify
+from pipeline.storage.members import decode_member
+from pipeline.storage.shards import iter_samples
 from tests.conftest import MODEL_SMALL, SMALL, model_config, run_prepare
 
 STAGES = ("images", "dinov2", "height")
@@ -228,7 +228,7 @@ def test_a_stage_added_later_keeps_the_first_ones_facts_and_bytes(vigor_world, t
 def test_a_byte_cap_cuts_every_stage_into_parts_near_it(vigor_world, tiny_models, tmp_path):
     """``shard_bytes``: each stage's tars stay near the cap (a sample is never split), the parts of a
     stage together hold its shard, and the stream, verify and inspect read them as one shard."""
-    from pipeline.dataset import open_dataset, read_sample
+    from pipeline.storage.dataset import open_dataset, read_sample
     from pipeline.stream import open_stream
 
     cap = 48_000

@@ -18,9 +18,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.remote import RemoteReadError, ShardCache, read_url
+from pipeline.commands.verify import verify
+from pipeline.storage.remote import RemoteReadError, ShardCache, read_url
 from pipeline.stream import open_stream
-from pipeline.verify import verify
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 FAST = {"VIEWBRIDGE_RETRY_DELAY": "0.01", "VIEWBRIDGE_TIMEOUT": "1"}
@@ -174,7 +174,7 @@ def test_a_cached_shard_changed_in_place_is_fetched_again(small_dataset, served,
 def _source_with_one_served_panorama(world: Path, server: FaultyServer):
     """The world's source index with one sample's panorama read from ``server`` (which serves the
     world folder): the injected source file. Returns (index, that sample's key, its URL path)."""
-    from pipeline.sources.vigor import read_vigor
+    from pipeline.prepare.sources.vigor import read_vigor
     from tests.conftest import small_config
 
     config = small_config()
@@ -189,7 +189,7 @@ def _source_with_one_served_panorama(world: Path, server: FaultyServer):
 @pytest.mark.slow
 def test_a_source_read_that_fails_is_retried_and_a_rerun_writes_what_stayed_quarantined(
         vigor_world, served, fast_retries, monkeypatch, tmp_path):
-    from pipeline.jobs import prepare
+    from pipeline.prepare.job import prepare
     from tests.conftest import shard_bytes
 
     server = served(vigor_world)

@@ -12,8 +12,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.output_guard import LOCK_NAME, OWNER_MARKER, ForeignFolderError, OutputBusyError, claim_output
-from pipeline.verify import verify
+from pipeline.commands.verify import verify
+from pipeline.storage.output_guard import LOCK_NAME, OWNER_MARKER, ForeignFolderError, OutputBusyError, claim_output
 from tests.conftest import run_prepare, shard_bytes, small_config
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.training import train_config
+from pipeline.commands.training import train_config
 from viewbridge import geometry
 from viewbridge.model.config import ModelConfig
 from viewbridge.model.descriptor_head import FG2DescriptorHead

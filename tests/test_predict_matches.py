@@ -10,13 +10,14 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from pipeline.config import load_config
-from pipeline.depth import PRESETS, decode_depth
-from pipeline.evaluate_matches import load_fields
-from pipeline.predict_matches import PredictionError, PredictOptions, predict
-from pipeline.sources import read_source
+from pipeline.commands.evaluate_matches import load_fields
+from pipeline.commands.predict_matches import PredictionError, PredictOptions, predict
+from pipeline.commands.training import run_train, train_config
+from pipeline.prepare.source_images import decode_depth
+from pipeline.prepare.sources import read_source
+from pipeline.settings.config import load_config
+from pipeline.storage.depth import PRESETS
 from pipeline.stream import pose_labels
-from pipeline.training import run_train, train_config
 from tests.conftest import WIDE, run_source, synth_world
 from viewbridge import dense_matching, geometry, matches
 from viewbridge.checkpoint import load_checkpoint, save_checkpoint

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.commands.preflight import preflight
 from pipeline.model_stages import model_stage
-from pipeline.preflight import preflight
-from pipeline.sources.vigor import read_vigor
+from pipeline.prepare.sources.vigor import read_vigor
 from tests.conftest import small_config
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
@@ -43,7 +43,7 @@ def test_byte_estimate_is_within_ten_percent_of_the_written_shards(vigor_world, 
 
 
 def test_feature_bytes_follow_the_configured_sizes():
-    from pipeline.config import load_config
+    from pipeline.settings.config import load_config
 
     config = load_config("vigor")  # FG2's ViT-L/14 sizes: 51 x 102 and 45 x 45 tokens of 1024 channels
     fp16, _ = model_stage("dinov2").stored_bytes(config)

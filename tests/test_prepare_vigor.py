@@ -7,11 +7,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.manifest import load_manifest
-from pipeline.members import decode_member
-from pipeline.shards import iter_samples
+from pipeline.commands.verify import verify
+from pipeline.storage.manifest import load_manifest
+from pipeline.storage.members import decode_member
+from pipeline.storage.shards import iter_samples
 from pipeline.synth.world import WorldFrame
-from pipeline.verify import verify
 from tests.conftest import run_prepare, shard_bytes, small_config
 from viewbridge import geometry
 

@@ -6,10 +6,10 @@ import shutil
 import pyarrow.parquet as pq
 import pytest
 
-import pipeline.publish
-from pipeline.dataset import open_dataset, read_sample
-from pipeline.publish import PublishError, publish
-from pipeline.verify import verify
+import pipeline.commands.publish
+from pipeline.commands.publish import PublishError, publish
+from pipeline.commands.verify import verify
+from pipeline.storage.dataset import open_dataset, read_sample
 from tests.conftest import run_prepare, small_config
 
 
@@ -26,7 +26,7 @@ def test_failed_publish_over_a_copy_leaves_it_valid(small_dataset, second_versio
     publish(str(small_dataset / "manifest.json"), str(dest), progress=False)
     old_manifest = (dest / "manifest.json").read_text()
     assert verify(str(dest / "manifest.json")).ok
-    real_write, writes = pipeline.publish._write, []
+    real_write, writes = pipeline.commands.publish._write, []
 
     def failing_write(url, data):
         writes.append(url)
@@ -34,13 +34,13 @@ def test_failed_publish_over_a_copy_leaves_it_valid(small_dataset, second_versio
             raise OSError(28, "No space left on device", url)
         real_write(url, data)
 
-    monkeypatch.setattr(pipeline.publish, "_write", failing_write)
+    monkeypatch.setattr(pipeline.commands.publish, "_write", failing_write)
     with pytest.raises(OSError, match="No space left"):
         publish(str(second_version / "manifest.json"), str(dest), progress=False)
     assert (dest / "manifest.json").read_text() == old_manifest  # the readers' manifest is untouched
     report = verify(str(dest / "manifest.json"))
     assert report.ok and report.samples == 32
-    monkeypatch.setattr(pipeline.publish, "_write", real_write)
+    monkeypatch.setattr(pipeline.commands.publish, "_write", real_write)
     (dest / "previous.json").write_text(old_manifest)  # a reader still holding the old manifest
     publish(str(second_version / "manifest.json"), str(dest), progress=False)
     assert json.loads((dest / "manifest.json").read_text())["config_hash"] != json.loads(old_manifest)["config_hash"]

@@ -11,9 +11,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.sources.vigor import LayoutError, read_vigor
+from pipeline.commands.verify import verify
+from pipeline.prepare.sources.vigor import LayoutError, read_vigor
 from pipeline.stream import open_stream
-from pipeline.verify import verify
 from tests.conftest import SMALL, run_prepare, small_config
 
 LABELS = "splits__corrected"
@@ -148,7 +148,7 @@ def test_enormous_header_is_refused_before_decoding_in_bounded_memory(vigor_worl
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b""))
     probe = ("import resource, sys\n"
              "from pipeline import source_images\n"
-             "from pipeline.records import BadInput\n"
+             "from pipeline.storage.records import BadInput\n"
              "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
              "data = open(sys.argv[1], 'rb').read()\n"
              "for expected in ((640, 640), None):\n"

@@ -11,8 +11,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline.commands.verify import verify
 from pipeline.stream import open_stream
-from pipeline.verify import verify
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 
@@ -39,7 +39,7 @@ def http_url(dataset):
 def test_large_files_over_a_server_without_range_requests(tmp_path):
     """python -m http.server ignores Range: shards larger than fsspec's 5 MB block still arrive whole,
     and a capped read stops after the cap."""
-    from pipeline.remote import read_url
+    from pipeline.storage.remote import read_url
 
     data = bytes(range(256)) * (12 << 12)  # 12 MiB
     (tmp_path / "big.tar").write_bytes(data)

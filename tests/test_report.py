@@ -110,8 +110,8 @@ def test_report_and_audit_over_http(featured_dataset, vigor_world, tmp_path):
     import threading
     from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 
-    from pipeline.audit_labels import audit_labels
-    from pipeline.report import build_report
+    from pipeline.commands.audit_labels import audit_labels
+    from pipeline.commands.report import build_report
 
     class Quiet(SimpleHTTPRequestHandler):
         def log_message(self, *args):
@@ -139,8 +139,8 @@ def test_strings_from_a_dataset_never_become_markup(dataset_copy, tmp_path):
     quotes the label line) is escaped; the page forbids scripts whatever slips through."""
     import pyarrow as pa
 
-    from pipeline.manifest import ManifestError, load_manifest
-    from pipeline.report import build_report
+    from pipeline.commands.report import build_report
+    from pipeline.storage.manifest import ManifestError, load_manifest
 
     manifest_path = dataset_copy / "manifest.json"
     original = manifest_path.read_text()

@@ -9,11 +9,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.config import load_config
-from pipeline.members import decode_member
-from pipeline.shards import iter_samples
-from pipeline.sources.vigor_tiles import TileGrid, tile_centre
+from pipeline.prepare.sources.vigor_tiles import TileGrid, tile_centre
+from pipeline.settings.config import load_config
 from pipeline.stages.satellite import gsd_crop
+from pipeline.storage.members import decode_member
+from pipeline.storage.shards import iter_samples
 from pipeline.synth.render import render_ortho
 from pipeline.synth.vigor_layout import write_vigor_world
 from pipeline.synth.world import WorldFrame
@@ -114,8 +114,8 @@ def test_a_tile_grid_finds_the_ring_a_crop_reaches_nearest_first():
 
 
 def test_mosaic_is_refused_for_dressd(dressd_world, tmp_path):
-    from pipeline.config_schema import ConfigError
-    from pipeline.sources import dressd
+    from pipeline.prepare.sources import dressd
+    from pipeline.settings.config_schema import ConfigError
 
     with pytest.raises(ConfigError, match="sat.fill=mosaic: only VIGOR's tiles"):
         dressd.read(str(dressd_world), load_config("dressd", overrides=("sat.fill=mosaic",)))

@@ -11,10 +11,10 @@ import torch
 from dask.distributed import LocalCluster
 
 from pipeline import model_stages
+from pipeline.commands.training import training_fields
 from pipeline.model_stages import registry
 from pipeline.model_stages.spec import ModelStage, StreamField
 from pipeline.stream import open_stream
-from pipeline.training import training_fields
 from tests.conftest import run_prepare, small_config
 from viewbridge.errors import UserError
 

@@ -9,9 +9,9 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from pipeline.buffer_pool import BufferPool
-from pipeline.remote import ShardChecksumError, UnsafeManifestError
+from pipeline.storage.remote import ShardChecksumError, UnsafeManifestError
 from pipeline.stream import StreamError, open_stream
+from pipeline.stream.buffer_pool import BufferPool
 from viewbridge import geometry
 
 
@@ -231,7 +231,7 @@ def test_our_tar_reader_yields_what_webdataset_reads(dataset):
     as the seekable reader the stream uses (and a member filter only drops members)."""
     import webdataset as wds
 
-    from pipeline.shards import iter_samples
+    from pipeline.storage.shards import iter_samples
 
     tars = sorted((dataset / "shards").rglob("*.tar"))
     assert tars

@@ -1,10 +1,10 @@
-"""index.parquet and quarantine.parquet carry declared types (pipeline.tables), whatever the rows hold."""
+"""index.parquet and quarantine.parquet carry declared types (pipeline.storage.tables), whatever the rows hold."""
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.jobs import write_table
-from pipeline.tables import BASE_INDEX_COLUMNS, INDEX_TYPES, QUARANTINE_TYPES
+from pipeline.prepare.job import write_table
+from pipeline.storage.tables import BASE_INDEX_COLUMNS, INDEX_TYPES, QUARANTINE_TYPES
 from tests.conftest import run_prepare, small_config
 
 

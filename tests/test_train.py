@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.provenance import code_version
+from pipeline.commands.training import run_evaluate, run_train, train_config
+from pipeline.storage.provenance import code_version
 from pipeline.stream import StreamError, open_stream
-from pipeline.training import run_evaluate, run_train, train_config
 from tests.conftest import model_config, run_prepare
 from viewbridge.checkpoint import CheckpointError, load_checkpoint
 from viewbridge.train import TrainConfig, TrainConfigError, learning_rate
@@ -67,12 +67,12 @@ def test_cosine_schedule_warms_up_then_decays_to_zero_at_max_steps():
 
 
 def test_bad_train_section_fails_before_the_stream_starts(featured, tmp_path, monkeypatch):
-    import pipeline.training
+    import pipeline.commands.training
 
     def no_stream(*_, **__):
         raise AssertionError("the stream was opened")
 
-    monkeypatch.setattr(pipeline.training, "open_stream", no_stream)
+    monkeypatch.setattr(pipeline.commands.training, "open_stream", no_stream)
     with pytest.raises(TrainConfigError, match="set train.max_steps"):
         run_train(str(featured / "manifest.json"), "same_area/train",
                   train_config(TINY, ("train.lr_schedule=cosine",)), tmp_path / "r")
@@ -118,7 +118,7 @@ def test_height_loss_without_the_height_stage_is_refused(featured, tmp_path):
 
 def test_online_backbone_gives_the_cached_tokens(featured, tiny_models):
     """The online path (DINOv2 on the streamed images) feeds the model what `prepare` cached."""
-    from pipeline.online_backbone import OnlineFeatures
+    from pipeline.model_stages.online_backbone import OnlineFeatures
     from pipeline.stages.features import cosine
 
     manifest = str(featured / "manifest.json")
@@ -211,10 +211,10 @@ def test_known_orientation_solver_solve_reports_yaw_and_given_keeps_it(featured,
 
 def test_rotated_evaluation_runs_dinov2_on_the_pixel_rolled_panorama(featured, tiny_models, tmp_path):
     """Frozen per-key headings; DINOv2 on the rolled pixels (the paper); refused without weights."""
-    from pipeline.models import load_dinov2
+    from pipeline.commands.training import model_inputs
+    from pipeline.model_stages.models import load_dinov2
     from pipeline.stages.features import tensor_input, token_map
     from pipeline.stream import frozen_heading_change
-    from pipeline.training import model_inputs
     from viewbridge import geometry
 
     manifest = str(featured / "manifest.json")
@@ -287,9 +287,9 @@ def test_random_headings_in_training_roll_pixels_or_are_refused_on_cached_tokens
     """FG2 trains on pixel-rolled panoramas: unknown-orientation training on cached tokens is refused in
     one line naming --approximate-roll; with the online backbone the tokens a step sees are DINOv2 on the
     pixel-rolled panorama, and the checkpoint records the roll."""
-    from pipeline.models import load_dinov2
+    from pipeline.commands.training import model_inputs
+    from pipeline.model_stages.models import load_dinov2
     from pipeline.stages.features import tensor_input, token_map
-    from pipeline.training import model_inputs
     from viewbridge import geometry
 
     manifest = str(featured / "manifest.json")

@@ -12,8 +12,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.shards import iter_samples, write_tar
-from pipeline.verify import verify
+from pipeline.commands.verify import verify
+from pipeline.storage.shards import iter_samples, write_tar
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 

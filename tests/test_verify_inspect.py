@@ -8,9 +8,9 @@ from pathlib import Path
 import cv2
 import pytest
 
-from pipeline.manifest import load_manifest
-from pipeline.remote import UnsafeManifestError
-from pipeline.verify import verify
+from pipeline.commands.verify import verify
+from pipeline.storage.manifest import load_manifest
+from pipeline.storage.remote import UnsafeManifestError
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 

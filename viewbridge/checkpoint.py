@@ -29,7 +29,7 @@ class CheckpointError(UserError):
 def save_checkpoint(path: str | Path, tensors: dict, meta: dict) -> None:
     """Write ``tensors`` (state dicts, tensors) and ``meta`` (JSON) atomically to ``path``."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.vbtmp-{os.getpid()}")  # pipeline.atomic's naming
+    tmp = path.with_name(f".{path.name}.vbtmp-{os.getpid()}")  # pipeline.storage.atomic's naming
     try:
         torch.save({"format": FORMAT, "meta": json.dumps(meta, sort_keys=True), **tensors}, tmp)
         os.replace(tmp, path)

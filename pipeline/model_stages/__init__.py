@@ -1,8 +1,13 @@
-"""Model stages of `prepare`: one module per stage, each describing itself with a ModelStage.
+"""Model stages of `prepare`: one module per stage, each describing itself with a ModelStage; the
+registry that both the prepare job (writing) and the stream (reading) follow. Also the frozen models'
+loading (``models``) and the online backbone of training (``online_backbone``).
+
+May import: storage, settings, the prepare job's array stages and ``viewbridge``; never the job,
+the stream or a command.
 
 To add one (another backbone, rotated features, ...): write ``pipeline/model_stages/<name>.py`` with a
 ``STAGE = ModelStage(...)`` and list it in ``STAGES`` below, then add its config section to
-``configs/vigor.yaml``. The job (`jobs.py`), the manifest, the dry run, the stream's decode and
+``configs/vigor.yaml``. The job (`pipeline/prepare/job.py`), the manifest, the dry run, the stream's decode and
 collate, and the trainer's field list read the description; an unknown stage name fails loudly, and
 two stages that claim one stream field are refused when the registry is built.
 """

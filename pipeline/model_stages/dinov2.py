@@ -7,10 +7,10 @@ import time
 import numpy as np
 import torch
 
-from pipeline import models
+from pipeline.model_stages import models
 from pipeline.model_stages.spec import ModelStage, StreamField
-from pipeline.shards import npy_file_bytes, tar_bytes
 from pipeline.stages import features
+from pipeline.storage.shards import npy_file_bytes, tar_bytes
 
 VIEWS = (("grd_dino", "pano.jpg", "pano_input", "panorama"), ("sat_dino", "sat", "sat_input", "satellite crop"))
 

@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import torch
 
-from pipeline import models
+from pipeline.model_stages import models
 from pipeline.model_stages.spec import ModelStage, StreamField
-from pipeline.shards import npy_file_bytes, tar_bytes
 from pipeline.stages import height as height_maps
+from pipeline.storage.shards import npy_file_bytes, tar_bytes
 
 
 def run(samples: list[tuple[str, dict]], cfg: dict, device: str, dtype: str):

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import torch
 
-from pipeline import models
-from pipeline.commits import commit, shard_path
-from pipeline.members import decode_member, encode_member
-from pipeline.shards import PartWriter, iter_samples, tar_bytes
+from pipeline.model_stages import models
+from pipeline.storage.commits import commit, shard_path
+from pipeline.storage.members import decode_member, encode_member
+from pipeline.storage.shards import PartWriter, iter_samples, tar_bytes
 
 
 def configure_torch(config: dict, workers: int) -> tuple[str, str]:
@@ -63,7 +63,7 @@ def merge_stats(total: dict, part: dict) -> dict:
 def build_model_shard(name: str, group: str, stage: str, config: dict, out: str, facts: dict,
                       workers: int) -> dict:
     """The Dask task of one model stage for one shard; returns its commit marker, which records
-    the stage's ``facts`` (``jobs.stage_plan``). The images are read, run and written in chunks of
+    the stage's ``facts`` (``pipeline.prepare.job.stage_plan``). The images are read, run and written in chunks of
     one output part (``shard_bytes``): memory holds one part, not the shard."""
     from pipeline.model_stages import model_stage
 

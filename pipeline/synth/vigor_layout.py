@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.output_guard import claim_output
+from pipeline.storage.output_guard import claim_output
 from pipeline.synth.city import build_city, street_positions
 from pipeline.synth.common import SCENES, panoid, run_pool, save_scene, write_lines
 from pipeline.synth.render import render_ortho, render_panorama
