@@ -1,8 +1,15 @@
-"""Shared fixtures: one synthetic VIGOR world per test session, and helpers to run the job."""
+"""Shared fixtures: one synthetic VIGOR world per test session, and helpers to run the job.
+
+Under pytest-xdist every worker is its own process with its own session fixtures; the worlds,
+models and datasets below are built once per test run all the same (:func:`built_once`), by
+whichever worker asks first, and read by the others.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -11,8 +18,9 @@ import time
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
-from pipeline.prepare.job import prepare
+from pipeline.prepare.job import PrepareResult, prepare
 from pipeline.prepare.sources import vigor
 from pipeline.prepare.sources.vigor import read_vigor
 from pipeline.settings.config import load_config
@@ -27,16 +35,48 @@ def private_cache(tmp_path_factory):
     os.environ["VIEWBRIDGE_CACHE"] = str(tmp_path_factory.mktemp("vb-cache"))
 
 
+def built_once(tmp_path_factory, name: str, build) -> tuple[Path, object]:
+    """``(folder, build(folder))``, built once per test run: the first worker to ask builds it under a
+    file lock and records the result (a PrepareResult, a dict of paths, None) as JSON; the others
+    wait for the lock and read it. A build that failed half-way is redone by the next one to ask."""
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "built-once"
+    root.mkdir(exist_ok=True)
+    folder, record = root / name, root / f"{name}.json"
+    with FileLock(str(root / f"{name}.lock")):
+        if not record.is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            result = build(folder)
+            record.write_text(json.dumps(_as_json(result)))
+        return folder, _from_json(json.loads(record.read_text()))
+
+
+def _as_json(result):
+    if isinstance(result, PrepareResult):
+        return {"prepare_result": dataclasses.asdict(result) | {"manifest_path": str(result.manifest_path)}}
+    return {"value": {k: str(v) for k, v in result.items()} if isinstance(result, dict) else result}
+
+
+def _from_json(record):
+    if "prepare_result" in record:
+        fields = record["prepare_result"]
+        return PrepareResult(**fields | {"manifest_path": Path(fields["manifest_path"])})
+    return record["value"]
+
+
 SMALL = ("shard_size=3", "pano.height=128", "pano.width=256", "sat.size=128", "sat.gsd=0.6")
 
 
 def synth_world(tmp_path_factory, layout: str, panoramas: int) -> Path:
-    """A fresh synthetic world in the ``vigor`` or ``dressd`` layout (seed 0, two render processes)."""
-    from pipeline.synth.dressd_layout import write_dressd_world
+    """The synthetic world in the ``vigor`` or ``dressd`` layout with this many panoramas (seed 0, two
+    render processes), built once per test run."""
+    from pipeline.synth import WRITERS
 
-    root = tmp_path_factory.mktemp(f"{layout}_world")
-    (write_vigor_world if layout == "vigor" else write_dressd_world)(root, panoramas=panoramas, seed=0, workers=2)
-    return root
+    def render(root: Path) -> None:
+        WRITERS[layout](root, panoramas=panoramas, seed=0, workers=2)
+
+    return built_once(tmp_path_factory, f"{layout}_world_{panoramas}", render)[0]
 
 
 @pytest.fixture(scope="session")
@@ -50,11 +90,15 @@ def truth(vigor_world) -> dict:
 
 
 @pytest.fixture(scope="session")
-def small_dataset(vigor_world, tmp_path_factory) -> Path:
-    """The world prepared once with the small config; tests that damage it work on a copy."""
-    out = tmp_path_factory.mktemp("small_dataset")
-    run_prepare(vigor_world, out)
-    return out
+def small_prepared(vigor_world, tmp_path_factory) -> tuple[Path, PrepareResult]:
+    """The world prepared once with the small config, and the job's result; tests that damage it work
+    on a copy."""
+    return built_once(tmp_path_factory, "small_dataset", lambda out: run_prepare(vigor_world, out))
+
+
+@pytest.fixture(scope="session")
+def small_dataset(small_prepared) -> Path:
+    return small_prepared[0]
 
 
 @pytest.fixture
@@ -131,7 +175,7 @@ MODEL_SMALL = ("dinov2.pano_input=[126,252]", "dinov2.sat_input=[126,126]", "hei
 def tiny_models(tmp_path_factory) -> dict:
     from pipeline.model_stages.models import make_tiny_models
 
-    return {k: str(v) for k, v in make_tiny_models(tmp_path_factory.mktemp("models")).items()}
+    return built_once(tmp_path_factory, "tiny_models", make_tiny_models)[1]
 
 
 def model_config(tiny_models: dict, *extra: str) -> dict:
@@ -139,6 +183,22 @@ def model_config(tiny_models: dict, *extra: str) -> dict:
     config["dinov2"]["weights"] = tiny_models["dinov2"]
     config["height"]["weights"] = tiny_models["depth-anything"]
     return config
+
+
+FEATURED_STAGES = ("images", "dinov2", "height")
+
+
+@pytest.fixture(scope="session")
+def featured_prepared(vigor_world, tiny_models, tmp_path_factory) -> tuple[Path, PrepareResult]:
+    """The world prepared once with every stage (tiny DINOv2 and Depth Anything), and the job's result:
+    the dataset of the model-stage, training and checkpoint tests; tests that damage it work on a copy."""
+    return built_once(tmp_path_factory, "featured_dataset", lambda out: run_prepare(
+        vigor_world, out, model_config(tiny_models), stages=FEATURED_STAGES))
+
+
+@pytest.fixture(scope="session")
+def featured_dataset(featured_prepared) -> Path:
+    return featured_prepared[0]
 
 
 LEARNING_WORLD = ("pano.height=256", "pano.width=512", "sat.size=256", "sat.gsd=0.3", "shard_size=16",

@@ -17,7 +17,7 @@ import pytest
 from pipeline.stages.cvfm import correspondence_field, decode_field, depth_grid
 from pipeline.storage.members import decode_member
 from pipeline.storage.shards import iter_samples
-from tests.conftest import run_source
+from tests.conftest import built_once, run_source
 from viewbridge import geometry
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
@@ -33,9 +33,7 @@ def _samples(out: Path):
 
 @pytest.fixture(scope="module")
 def cvfm(dressd_world, tmp_path_factory):
-    out = tmp_path_factory.mktemp("cvfm")
-    result = run_source("cvfm", dressd_world, out, *CVFM_SMALL)
-    return out, result
+    return built_once(tmp_path_factory, "cvfm", lambda out: run_source("cvfm", dressd_world, out, *CVFM_SMALL))
 
 
 def _true_range(boxes, cam, rays):

@@ -10,7 +10,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.conftest import model_config, run_prepare
 from viewbridge.checkpoint import CheckpointError, load_checkpoint
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
@@ -28,10 +27,8 @@ class Planted:
 
 
 @pytest.fixture(scope="module")
-def featured(vigor_world, tiny_models, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ckpt_ds")
-    run_prepare(vigor_world, out, model_config(tiny_models), stages=("images", "dinov2", "height"))
-    return out
+def featured(featured_dataset):
+    return featured_dataset
 
 
 def _planted_checkpoint(path: Path, marker: Path) -> bytes:

@@ -4,15 +4,14 @@ import pytest
 import torch
 
 from pipeline.stream import open_stream
-from tests.conftest import model_config, run_prepare
+from tests.conftest import built_once, model_config, run_prepare
 from viewbridge.batch import batch_to
 
 
 @pytest.fixture(scope="module")
 def int8_dataset(vigor_world, tiny_models, tmp_path_factory):
-    out = tmp_path_factory.mktemp("int8")
-    run_prepare(vigor_world, out, model_config(tiny_models, "dinov2.dtype=int8"), stages=("images", "dinov2"))
-    return out
+    return built_once(tmp_path_factory, "int8_dataset", lambda out: run_prepare(
+        vigor_world, out, model_config(tiny_models, "dinov2.dtype=int8"), stages=("images", "dinov2")))[0]
 
 
 @pytest.mark.parametrize("orientation", ["known", "unknown"])

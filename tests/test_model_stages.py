@@ -24,10 +24,8 @@ STAGES = ("images", "dinov2", "height")
 
 
 @pytest.fixture(scope="module")
-def featured(vigor_world, tiny_models, tmp_path_factory):
-    out = tmp_path_factory.mktemp("featured")
-    result = run_prepare(vigor_world, out, model_config(tiny_models), stages=STAGES)
-    return out, result
+def featured(featured_prepared):
+    return featured_prepared
 
 
 def _read(out: Path, stage: str) -> dict:

@@ -18,7 +18,7 @@ from pipeline.prepare.sources import read_source
 from pipeline.settings.config import load_config
 from pipeline.storage.depth import PRESETS
 from pipeline.stream import pose_labels
-from tests.conftest import WIDE, run_source, synth_world
+from tests.conftest import WIDE, built_once, run_source, synth_world
 from viewbridge import dense_matching, geometry, matches
 from viewbridge.checkpoint import load_checkpoint, save_checkpoint
 from viewbridge.metrics import cvfm_scores, dense_scores
@@ -40,10 +40,8 @@ def world(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def featured_cvfm(world, tiny_models, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("cvfm_feat")
-    run_source("cvfm", world, out, *SMALL, f"dinov2.weights={tiny_models['dinov2']}",
-               stages=("images", "dinov2"))
-    return out
+    return built_once(tmp_path_factory, "cvfm_96_features", lambda out: run_source(
+        "cvfm", world, out, *SMALL, f"dinov2.weights={tiny_models['dinov2']}", stages=("images", "dinov2")))[0]
 
 
 @pytest.fixture(scope="module")

@@ -17,10 +17,8 @@ from viewbridge import geometry
 
 
 @pytest.fixture(scope="module")
-def prepared(vigor_world, tmp_path_factory):
-    out = tmp_path_factory.mktemp("prepared")
-    result = run_prepare(vigor_world, out)
-    return out, result
+def prepared(small_prepared):
+    return small_prepared
 
 
 def _samples(out):

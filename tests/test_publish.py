@@ -10,15 +10,14 @@ import pipeline.commands.publish
 from pipeline.commands.publish import PublishError, publish
 from pipeline.commands.verify import verify
 from pipeline.storage.dataset import open_dataset, read_sample
-from tests.conftest import run_prepare, small_config
+from tests.conftest import built_once, run_prepare, small_config
 
 
 @pytest.fixture(scope="module")
 def second_version(vigor_world, tmp_path_factory):
     """The same world prepared with another config: other shards, other tables."""
-    out = tmp_path_factory.mktemp("v2")
-    run_prepare(vigor_world, out, small_config("sat.codec=jpg"))
-    return out
+    return built_once(tmp_path_factory, "jpg_dataset", lambda out: run_prepare(
+        vigor_world, out, small_config("sat.codec=jpg")))[0]
 
 
 def test_failed_publish_over_a_copy_leaves_it_valid(small_dataset, second_version, tmp_path, monkeypatch):

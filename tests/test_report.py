@@ -13,7 +13,7 @@ import cv2
 import pyarrow.parquet as pq
 import pytest
 
-from tests.conftest import model_config, run_prepare, run_source
+from tests.conftest import built_once, model_config, run_prepare, run_source
 
 PIPELINE = str(Path(sys.executable).parent / "pipeline")
 BROWSER = shutil.which("chromium-headless-shell") or shutil.which("chromium")
@@ -37,28 +37,29 @@ def _render(page: Path, shot: Path, tmp: Path) -> tuple[str, str, set[str]]:
 
 
 @pytest.fixture(scope="module")
-def featured_dataset(vigor_world, tiny_models, tmp_path_factory):
+def report_dataset(vigor_world, tiny_models, tmp_path_factory):
     """The world with one truncated panorama, prepared with images, DINOv2 and heights."""
-    root = tmp_path_factory.mktemp("report_world") / "world"
-    shutil.copytree(vigor_world, root)
-    pano = sorted((root / "Seattle" / "panorama").iterdir())[0]
-    pano.write_bytes(pano.read_bytes()[:1000])
-    out = tmp_path_factory.mktemp("report_ds")
-    run_prepare(root, out, model_config(tiny_models, "max_error_rate=1.0"), stages=("images", "dinov2", "height"))
-    return out
+    def build(out: Path) -> None:
+        root = out.parent / "report_world"
+        shutil.rmtree(root, ignore_errors=True)
+        shutil.copytree(vigor_world, root)
+        pano = sorted((root / "Seattle" / "panorama").iterdir())[0]
+        pano.write_bytes(pano.read_bytes()[:1000])
+        run_prepare(root, out, model_config(tiny_models, "max_error_rate=1.0"), stages=("images", "dinov2", "height"))
+
+    return built_once(tmp_path_factory, "report_dataset", build)[0]
 
 
 @pytest.fixture(scope="module")
 def cvfm_pairs(dressd_world, tmp_path_factory):
-    out = tmp_path_factory.mktemp("report_cvfm")
-    run_source("cvfm", dressd_world, out, "shard_size=4", "pano.height=256", "pano.width=512", "sat.size=320",
-               "sat.gsd=0.24")
-    return out
+    return built_once(tmp_path_factory, "report_cvfm", lambda out: run_source(
+        "cvfm", dressd_world, out, "shard_size=4", "pano.height=256", "pano.width=512", "sat.size=320",
+        "sat.gsd=0.24"))[0]
 
 
 @pytest.mark.parametrize("which", ["vigor", "cvfm"])
-def test_report_renders_in_a_browser_with_the_index_counts(which, featured_dataset, cvfm_pairs, tmp_path):
-    manifest = (featured_dataset if which == "vigor" else cvfm_pairs) / "manifest.json"
+def test_report_renders_in_a_browser_with_the_index_counts(which, report_dataset, cvfm_pairs, tmp_path):
+    manifest = (report_dataset if which == "vigor" else cvfm_pairs) / "manifest.json"
     out = tmp_path / "report"
     audit = tmp_path / "audit"
     if which == "vigor":
@@ -104,7 +105,7 @@ def test_report_renders_in_a_browser_with_the_index_counts(which, featured_datas
         assert re.search(r"panoramas written: [\d.]+ % of VIGOR's 105,214 panoramas", dom)
 
 
-def test_report_and_audit_over_http(featured_dataset, vigor_world, tmp_path):
+def test_report_and_audit_over_http(report_dataset, vigor_world, tmp_path):
     """Both tools read through fsspec: an HTTP mirror gives the local figures."""
     import functools
     import threading
@@ -118,7 +119,7 @@ def test_report_and_audit_over_http(featured_dataset, vigor_world, tmp_path):
             pass
 
     servers = []
-    for folder in (featured_dataset, vigor_world):
+    for folder in (report_dataset, vigor_world):
         server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(folder)))
         threading.Thread(target=server.serve_forever, daemon=True).start()
         servers.append(server)
@@ -128,7 +129,7 @@ def test_report_and_audit_over_http(featured_dataset, vigor_world, tmp_path):
         assert remote.summary() == local.summary() and len(remote.rows) == len(local.rows) > 0
         page = build_report(f"{data_url}/manifest.json", tmp_path / "report", thumbnails=2)
         written = re.search(r'data-check="count-written-tables">(\d+)<', page.read_text()).group(1)
-        assert int(written) == pq.read_table(featured_dataset / "index.parquet").num_rows
+        assert int(written) == pq.read_table(report_dataset / "index.parquet").num_rows
     finally:
         for server in servers:
             server.shutdown()

@@ -15,7 +15,6 @@ import torch
 from pipeline.commands.training import run_evaluate, run_train, train_config
 from pipeline.storage.provenance import code_version
 from pipeline.stream import StreamError, open_stream
-from tests.conftest import model_config, run_prepare
 from viewbridge.checkpoint import CheckpointError, load_checkpoint
 from viewbridge.train import TrainConfig, TrainConfigError, learning_rate
 
@@ -24,10 +23,8 @@ TINY = str(Path(__file__).resolve().parents[1] / "configs" / "train" / "tiny.yam
 
 
 @pytest.fixture(scope="module")
-def featured(vigor_world, tiny_models, tmp_path_factory):
-    out = tmp_path_factory.mktemp("train_ds")
-    run_prepare(vigor_world, out, model_config(tiny_models), stages=("images", "dinov2", "height"))
-    return out
+def featured(featured_dataset):
+    return featured_dataset
 
 
 def _weights(run: Path) -> dict:
