@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.model_stages import model_stage, stage_names
 from pipeline.pictures.sample_drawing import draw_cvfm, draw_panorama, draw_satellite
 from pipeline.pictures.svg_plots import svg_histogram
 from pipeline.prepare.sources.common import missing_split_lines
@@ -230,15 +231,11 @@ def _geometry(index: list[dict], out: Path) -> str:
 
 
 def model_identity(spec: dict, config: dict) -> str:
-    """What a model stage's field is, as a reader compares runs: width, input size, dtype, anchor."""
-    if spec["stage"] == "dinov2":
-        size = spec.get("input_size") or ["?", "?"]
-        return f"DINOv2, {spec.get('channels', '?')}-d, input {size[0]} x {size[1]}, {spec.get('dtype')}"
-    if spec["stage"] == "height":
-        h = config.get("height", {})
-        return (f"Depth Anything V2, {h.get('size')} px map, ground anchored at {h.get('anchor_m')} m, "
-                f"{h.get('scale_rule')} scale, {h.get('layers')} layers over [{h.get('z_min')}, {h.get('z_max')}] m")
-    return "-"
+    """What a model stage's field is, as its stage describes it (``ModelStage.identity``); "-" for the
+    images stage and for a stage this code does not know."""
+    if spec["stage"] not in stage_names():
+        return "-"
+    return model_stage(spec["stage"]).identity(spec, config.get(spec["stage"], {}))
 
 
 def _stages(manifest: dict) -> str:

@@ -93,8 +93,14 @@ def time_forward(config: dict) -> float:
     return time.perf_counter() - start
 
 
+def identity(spec: dict, section: dict) -> str:
+    """The field's model as the report shows it: width, input size, dtype."""
+    size = spec.get("input_size") or ["?", "?"]
+    return f"DINOv2, {spec.get('channels', '?')}-d, input {size[0]} x {size[1]}, {spec.get('dtype')}"
+
+
 STAGE = ModelStage(name="dinov2", weights_flag="--dinov2", check_weights=models.check_dinov2, run=run,
                    describe=describe, stream_fields={
                        "grd_dino": StreamField("grd_dino.npy", "float16", online_input="pano"),
                        "sat_dino": StreamField("sat_dino.npy", "float16", online_input="sat")},
-                   stored_bytes=stored_bytes, time_forward=time_forward)
+                   stored_bytes=stored_bytes, time_forward=time_forward, identity=identity)

@@ -72,8 +72,14 @@ def time_forward(config: dict) -> float:
     return time.perf_counter() - start
 
 
+def identity(spec: dict, h: dict) -> str:
+    """The field's model as the report shows it: map size, anchor, scale rule, layers."""
+    return (f"Depth Anything V2, {h.get('size')} px map, ground anchored at {h.get('anchor_m')} m, "
+            f"{h.get('scale_rule')} scale, {h.get('layers')} layers over [{h.get('z_min')}, {h.get('z_max')}] m")
+
+
 STAGE = ModelStage(name="height", weights_flag="--depth-model", check_weights=models.check_depth_anything,
                    run=run, describe=describe,
                    stream_fields={"height": StreamField("height.npy", "float16"),
                                   "height_layer": StreamField("height_layer.npy", "int64", train=False)},
-                   stored_bytes=stored_bytes, time_forward=time_forward)
+                   stored_bytes=stored_bytes, time_forward=time_forward, identity=identity)

@@ -32,3 +32,6 @@ class ModelStage:
     stream_fields: dict[str, StreamField]  # stream field -> how it is read and batched
     stored_bytes: Callable[[dict], tuple[int, str]]  # config -> (tar bytes per sample, what set the size)
     time_forward: Callable[[dict], float]  # config -> seconds of one sample's forward pass on this CPU
+    # (manifest `fields` entry, the stage's config section) -> the model in one line, as a reader compares
+    # runs by (the report's stage table)
+    identity: Callable[[dict, dict], str] = lambda spec, section: "-"
