@@ -40,6 +40,7 @@ def test_a_user_error_exits_1_with_one_line_that_names_the_real_root(tmp_path):
     assert f"the dataset root is {tmp_path / 'root'}" in _one_error_line(run)
 
 
+@pytest.mark.slow
 def test_a_typo_in_a_setting_gets_the_closest_name(tmp_path):
     for setting, suggestion in (("shard_sise=5", "did you mean 'shard_size'"),
                                 ("pano.heigth=512", "did you mean 'height'"),

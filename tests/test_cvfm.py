@@ -52,6 +52,7 @@ def _true_range(boxes, cam, rays):
     return np.minimum(t_ground, t_box)
 
 
+@pytest.mark.slow
 def test_dressd_prepare_reads_the_layout(dressd_world, tmp_path):
     result = run_source("dressd", dressd_world, tmp_path, "shard_size=4", "pano.height=128",
                         "pano.width=256", "sat.size=256", "sat.gsd=0.3")
@@ -237,6 +238,7 @@ def test_cvfm_picture(cvfm, tmp_path):
     assert image.shape[0] > 256 + 640
 
 
+@pytest.mark.slow
 def test_bad_inputs_are_quarantined(dressd_world, tmp_path):
     root = tmp_path / "world"
     shutil.copytree(dressd_world, root)
@@ -266,6 +268,7 @@ def test_bad_inputs_are_quarantined(dressd_world, tmp_path):
     assert c["input"] == c["written"] + c["quarantined"] == 12 and c["quarantined"] == len(expect)
 
 
+@pytest.mark.slow
 def test_accept_list_restricts_the_pairs(dressd_world, tmp_path):
     truth = json.loads((dressd_world / "_synth" / "truth.json").read_text())
     keep = {f"{p['city']}_{p['panoid']}" for p in truth["panoramas"][:5]}
@@ -276,6 +279,7 @@ def test_accept_list_restricts_the_pairs(dressd_world, tmp_path):
     assert result.info["accept_list_unmatched"] == ["Nowhere_x"]
 
 
+@pytest.mark.slow
 def test_fields_only_build_matches_the_full_build(cvfm, dressd_world, tmp_path):
     out, _ = cvfm
     root = tmp_path / "world"

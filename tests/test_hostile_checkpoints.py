@@ -43,6 +43,7 @@ def _one_line_refusal(run, path: Path) -> None:
     assert str(path) in lines[0] and "refused" in lines[0], lines
 
 
+@pytest.mark.slow
 def test_planted_pickle_runs_in_no_command(featured, tmp_path):
     marker = tmp_path / "marker"
     planted = tmp_path / "planted.pt"
@@ -77,6 +78,7 @@ def test_other_files_are_refused_with_one_line(tmp_path):
         load_checkpoint(junk)
 
 
+@pytest.mark.slow
 def test_resume_on_another_dataset_is_refused_unless_asked(featured, tmp_path):
     manifest = featured / "manifest.json"
     other = tmp_path / "other"

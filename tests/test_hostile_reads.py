@@ -130,6 +130,7 @@ def test_stream_arguments_say_what_is_allowed(small_dataset, kwargs, allowed):
         open_stream(str(small_dataset / "manifest.json"), "all", **kwargs)
 
 
+@pytest.mark.slow
 def test_endless_inputs_behind_file_names_are_refused(world_copy, tmp_path):
     """A panorama that is an endless device, and one that is a FIFO (opening it would wait for a
     writer for ever), are quarantined (not_a_file) before a byte is read, and the job completes; a

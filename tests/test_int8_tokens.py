@@ -14,6 +14,7 @@ def int8_dataset(vigor_world, tiny_models, tmp_path_factory):
         vigor_world, out, model_config(tiny_models, "dinov2.dtype=int8"), stages=("images", "dinov2")))[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("orientation", ["known", "unknown"])
 def test_device_dequantisation_equals_the_cpu_one(int8_dataset, orientation):
     manifest = str(int8_dataset / "manifest.json")

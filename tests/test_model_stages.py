@@ -66,6 +66,7 @@ def test_stored_features_equal_a_direct_forward_pass(featured, tiny_models):
     assert manifest["stages"] == list(STAGES)
 
 
+@pytest.mark.slow
 def test_register_variant_and_int8_storage(vigor_world, tiny_models, tmp_path):
     config = model_config(tiny_models, "dinov2.dtype=int8")
     config["dinov2"]["weights"] = tiny_models["dinov2_registers"]
@@ -130,6 +131,7 @@ def test_stored_height_maps_hit_the_anchor_inside_the_tile(featured):
     assert manifest["fields"]["height.npy"]["anchor_m"] == -3.0
 
 
+@pytest.mark.slow
 def test_recomputing_one_stage_leaves_the_others_byte_identical(featured, vigor_world, tiny_models,
                                                                   tmp_path):
     out = tmp_path / "ds"
@@ -171,6 +173,7 @@ def test_v2_checkpoint_with_v1_indices_is_refused(tiny_models, tmp_path):
         check_depth_anything(bad)
 
 
+@pytest.mark.slow
 def test_non_finite_outputs_are_quarantined(vigor_world, tiny_models, tmp_path):
     from safetensors.torch import load_file, save_file
 
@@ -223,6 +226,7 @@ def test_a_stage_added_later_keeps_the_first_ones_facts_and_bytes(vigor_world, t
     assert f"verify: {written} samples (images {written}, " in run.stdout
 
 
+@pytest.mark.slow
 def test_a_byte_cap_cuts_every_stage_into_parts_near_it(vigor_world, tiny_models, tmp_path):
     """``shard_bytes``: each stage's tars stay near the cap (a sample is never split), the parts of a
     stage together hold its shard, and the stream, verify and inspect read them as one shard."""

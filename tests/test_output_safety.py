@@ -24,6 +24,7 @@ def _cmd(world: Path, out: Path, *overrides: str) -> list[str]:
             "--no-progress", *(a for o in overrides for a in ("--set", o))]
 
 
+@pytest.mark.slow
 def test_second_job_on_one_folder_is_refused_while_the_first_completes(vigor_world, tmp_path):
     out = tmp_path / "out"
     first = subprocess.Popen(_cmd(vigor_world, out, "shard_size=1"), stdout=subprocess.PIPE,
@@ -46,6 +47,7 @@ def test_second_job_on_one_folder_is_refused_while_the_first_completes(vigor_wor
     assert report.ok and report.samples == 32
 
 
+@pytest.mark.slow
 def test_stale_or_garbage_locks_are_taken_over(vigor_world, tmp_path):
     out = tmp_path / "out"
     claim_output(out, "prepare")  # a folder of ours whose job died
@@ -59,6 +61,7 @@ def test_stale_or_garbage_locks_are_taken_over(vigor_world, tmp_path):
         run_prepare(vigor_world, out)  # another host's lock is never guessed stale
 
 
+@pytest.mark.slow
 def test_folder_of_another_config_is_refused_without_overwrite(vigor_world, small_dataset, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(small_dataset, out)
@@ -87,6 +90,7 @@ def test_rerun_redoes_a_kept_shard_changed_in_place_and_a_garbage_marker(vigor_w
     assert shard_bytes(out) == shard_bytes(small_dataset)
 
 
+@pytest.mark.slow
 def test_resume_or_new_stage_with_other_labels_is_refused(world_copy, small_dataset, tmp_path):
     """The manifest records the label folder and each label file's sha256; a rerun that reads
     another label version (same config, edited files) is refused with both named."""
@@ -118,6 +122,7 @@ def _foreign_folder(path: Path) -> dict[str, bytes]:
     return _snapshot(path)
 
 
+@pytest.mark.slow
 def test_commands_refuse_a_folder_that_is_not_ours_and_touch_nothing(vigor_world, dressd_world, small_dataset,
                                                                       tmp_path):
     theirs = tmp_path / "theirs"
@@ -135,6 +140,7 @@ def test_commands_refuse_a_folder_that_is_not_ours_and_touch_nothing(vigor_world
         assert _snapshot(theirs) == before, cmd
 
 
+@pytest.mark.slow
 def test_overwrite_removes_only_what_our_jobs_wrote(vigor_world, small_dataset, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(small_dataset, out)
@@ -151,6 +157,7 @@ def test_overwrite_removes_only_what_our_jobs_wrote(vigor_world, small_dataset, 
     assert all(path.read_bytes() == data for path, data in theirs.items()) and not ours.exists()
 
 
+@pytest.mark.slow
 def test_synth_claims_its_root_and_inspect_writes_what_it_says(small_dataset, tmp_path):
     root = tmp_path / "w"
     run = subprocess.run([PIPELINE, "synth", "--layout", "vigor", "--out", str(root), "--panoramas", "4"],
@@ -171,6 +178,7 @@ def test_synth_claims_its_root_and_inspect_writes_what_it_says(small_dataset, tm
     assert run.returncode == 1 and "k.nope" in run.stderr and not (tmp_path / "k.nope").exists(), run.stderr
 
 
+@pytest.mark.slow
 def test_the_local_cluster_listens_on_loopback_only(vigor_world, tmp_path):
     seen = {}
 

@@ -117,6 +117,7 @@ def test_cli_predicts_evaluates_both_methods_and_draws(featured_cvfm, runs, tmp_
     assert run.returncode == 0 and (tmp_path / "k.png").stat().st_size > 0, run.stderr
 
 
+@pytest.mark.slow
 def test_every_written_match_lies_inside_its_images_nadir_included(featured_cvfm, tmp_path):
     """All 225 x 225 matches of the tiny grid (15 x 15 cells) of one pair, written by the CLI: the
     camera's own cell (the centre, at a height below the camera) projects onto the nadir, y = H, which
@@ -143,6 +144,7 @@ def test_every_written_match_lies_inside_its_images_nadir_included(featured_cvfm
         assert (np.floor(v).astype(int) <= size - 1).all()
 
 
+@pytest.mark.slow
 def test_fg2_variant_switches_off_the_surface_model_and_the_refiner(featured_cvfm, tmp_path):
     run = subprocess.run([PIPELINE, "train", "--manifest", str(featured_cvfm / "manifest.json"), "--config", QUICK,
                           "--variant", "fg2", "--set", "train.max_steps=2", "--out", str(tmp_path)],
@@ -159,6 +161,7 @@ def _true_depth(world: Path) -> dict[str, np.ndarray]:
                                 tuple(config["source_sizes"]["depth"])) for s in source.samples}
 
 
+@pytest.mark.slow
 def test_dense_maps_from_true_depth_and_true_pose_land_within_5px(world, tmp_path):
     """Depth in Depth Anything's convention (disparity at an unknown scale), the scale fitted from
     30 correspondences, every pixel projected with the true pose: the benchmark's own geometry."""
@@ -227,11 +230,7 @@ def test_bad_prediction_inputs_fail_before_any_work(featured_cvfm, world, runs, 
     manifest = str(featured_cvfm / "manifest.json")
     with pytest.raises(PredictionError, match="no CVFM pair Nowhere_x"):
         predict(manifest, str(runs["trained"]), PredictOptions(keys=("Nowhere_x",)), progress=False)
-    narrow = ViewBridge(ModelConfig(**PRE_FG2_ENCODER, ffn_dim=0, bev_n=9, layers=1, d_model=16, heads=2, points=2,
-                                    desc_dim=16, feature_dim=12,
-                                    refiner_channels=2, refiner_hidden=32, matches=64))
-    from dataclasses import asdict
-    save_checkpoint(tmp_path / "narrow.pt", {"model": narrow.state_dict()}, {"model_config": asdict(narrow.cfg)})
+    _narrow_checkpoint(tmp_path / "narrow.pt")
     with pytest.raises(PredictionError, match="12-channel features but the features here have"):
         predict(manifest, str(tmp_path / "narrow.pt"), PredictOptions(), progress=False)
     plain = tmp_path / "plain"
@@ -281,3 +280,25 @@ def test_dense_cli_runs_depth_anything_on_the_stored_panoramas(featured_cvfm, ru
     assert "depth disparity" in run.stdout  # the tiny model is a relative one: its output is a disparity
     with np.load(tmp_path / "dense.npz") as z:
         assert z.files == [key] and z[key].shape == load_fields(manifest)[0][key][0].shape
+
+
+def _narrow_checkpoint(path: Path) -> None:
+    """An untrained checkpoint of a narrow model that reads 12-channel features."""
+    from dataclasses import asdict
+
+    narrow = ViewBridge(ModelConfig(**PRE_FG2_ENCODER, ffn_dim=0, bev_n=9, layers=1, d_model=16, heads=2, points=2,
+                                    desc_dim=16, feature_dim=12, refiner_channels=2, refiner_hidden=32, matches=64))
+    save_checkpoint(path, {"model": narrow.state_dict()}, {"model_config": asdict(narrow.cfg)})
+
+
+def test_a_dataset_without_correspondences_is_refused_in_one_line(small_dataset, tmp_path):
+    """predict-matches on a VIGOR dataset (no CVFM fields): exit 1, one line naming the dataset and the
+    command that builds a CVFM one, nothing written; a narrow untrained checkpoint is enough to get there."""
+    _narrow_checkpoint(tmp_path / "narrow.pt")
+    manifest = str(small_dataset / "manifest.json")
+    with pytest.raises(PredictionError, match=r"a 'vigor' dataset, not CVFM \(build one with `pipeline build-cvfm"):
+        predict(manifest, str(tmp_path / "narrow.pt"), PredictOptions(), progress=False)
+    run = subprocess.run([PIPELINE, "predict-matches", "--cvfm", manifest, "--checkpoint", str(tmp_path / "narrow.pt"),
+                          "--out", str(tmp_path / "p.parquet")], capture_output=True, text=True)
+    assert run.returncode == 1 and "not CVFM" in run.stderr and len(run.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "p.parquet").exists()

@@ -1,3 +1,4 @@
+
 """A killed worker or a killed job never changes the result; committed shards are kept."""
 
 import json
@@ -9,6 +10,7 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 from dask.distributed import Client
 
 from tests.conftest import run_prepare, shard_bytes, small_config
@@ -30,6 +32,7 @@ def _wait_for(predicate, timeout=120.0, step=0.01):
     return False
 
 
+@pytest.mark.slow
 def test_worker_sigkill_mid_job_gives_identical_shards(vigor_world, dask_cluster, tmp_path):
     config = small_config(*SLOW, "pano.height=714", "pano.width=1428", "sat.size=630",
                           "sat.gsd=0.12")
@@ -51,6 +54,7 @@ def test_worker_sigkill_mid_job_gives_identical_shards(vigor_world, dask_cluster
     assert shard_bytes(out) == shard_bytes(reference)
 
 
+@pytest.mark.slow
 def test_interrupted_job_resumes_without_rewriting_committed_shards(vigor_world, tmp_path):
     config = ("--set", "shard_size=1")
     out = tmp_path / "out"

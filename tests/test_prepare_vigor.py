@@ -127,6 +127,7 @@ def test_same_input_gives_byte_identical_shards(prepared, vigor_world, tmp_path)
     assert a["shards"] == b["shards"]
 
 
+@pytest.mark.slow
 def test_real_dask_scheduler_and_workers(prepared, vigor_world, dask_cluster, tmp_path):
     out, _ = prepared
     remote = tmp_path / "remote"

@@ -147,7 +147,7 @@ def test_enormous_header_is_refused_before_decoding_in_bounded_memory(vigor_worl
     png = tmp_path / "huge.png"
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b""))
     probe = ("import resource, sys\n"
-             "from pipeline import source_images\n"
+             "from pipeline.prepare import source_images\n"
              "from pipeline.storage.records import BadInput\n"
              "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
              "data = open(sys.argv[1], 'rb').read()\n"
@@ -164,6 +164,7 @@ def test_enormous_header_is_refused_before_decoding_in_bounded_memory(vigor_worl
     assert int(lines[2].split()[0]) < 100  # nothing near the 1.2 GB a decode would take
 
 
+@pytest.mark.slow
 def test_max_error_rate_fails_the_job_without_a_manifest(corrupted, tmp_path):
     root, _ = corrupted
     out = tmp_path / "out"
@@ -188,6 +189,7 @@ def test_wrong_root_says_what_is_expected(tmp_path):
         read_vigor(str(tmp_path / "nope"))
 
 
+@pytest.mark.slow
 def test_partial_download_prepares_what_is_there(world_copy, tmp_path):
     for city in ("SanFrancisco", "Chicago"):
         shutil.rmtree(world_copy / city)
@@ -219,6 +221,7 @@ def _quarantined(out: Path) -> dict[str, list[dict]]:
     return by_reason
 
 
+@pytest.mark.slow
 def test_label_values_that_no_camera_can_have_are_quarantined(world_copy, tmp_path):
     """NaN and infinite deltas, a NaN latitude, and a delta that puts the camera 5000 px outside its
     640 px tile parse as numbers: each gets its own reason, and nothing else is lost."""
@@ -244,6 +247,7 @@ def test_label_values_that_no_camera_can_have_are_quarantined(world_copy, tmp_pa
     assert verify(str(out / "manifest.json")).ok
 
 
+@pytest.mark.slow
 def test_dressd_split_values_and_a_panorama_named_far_from_its_tile(dressd_world, tmp_path):
     from tests.conftest import run_source
 
@@ -273,6 +277,7 @@ def test_dressd_split_values_and_a_panorama_named_far_from_its_tile(dressd_world
     assert c["input"] == c["written"] + c["quarantined"] and verify(str(out / "manifest.json")).ok
 
 
+@pytest.mark.slow
 def test_an_overlong_label_line_is_one_quarantine_row(world_copy, tmp_path):
     label = world_copy / "splits__corrected" / "Seattle" / "same_area_balanced_test__corrected.txt"
     label.write_text(label.read_text() + "\n" + "x" * 100_000 + " 1 2")
@@ -282,6 +287,7 @@ def test_an_overlong_label_line_is_one_quarantine_row(world_copy, tmp_path):
     assert result.counts["written"] == 32 and result.counts["input"] == 33
 
 
+@pytest.mark.slow
 def test_a_city_without_its_train_split_file_is_named_and_refused_unless_allowed(world_copy, tmp_path):
     """One city's same-area train file missing: its training panoramas would leave the split without a
     word. The dry run names the file, the job refuses, ``--allow-partial`` records it in the manifest."""

@@ -97,6 +97,7 @@ def s3(monkeypatch):
     server.stop()
 
 
+@pytest.mark.slow
 def test_publish_to_s3_then_stream_and_verify(dataset, s3):
     import os
 

@@ -57,6 +57,7 @@ def cvfm_pairs(dressd_world, tmp_path_factory):
         "sat.gsd=0.24"))[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["vigor", "cvfm"])
 def test_report_renders_in_a_browser_with_the_index_counts(which, report_dataset, cvfm_pairs, tmp_path):
     manifest = (report_dataset if which == "vigor" else cvfm_pairs) / "manifest.json"
@@ -105,6 +106,7 @@ def test_report_renders_in_a_browser_with_the_index_counts(which, report_dataset
         assert re.search(r"panoramas written: [\d.]+ % of VIGOR's 105,214 panoramas", dom)
 
 
+@pytest.mark.slow
 def test_report_and_audit_over_http(report_dataset, vigor_world, tmp_path):
     """Both tools read through fsspec: an HTTP mirror gives the local figures."""
     import functools

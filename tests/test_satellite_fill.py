@@ -75,6 +75,7 @@ def test_a_mosaicked_crop_is_the_world_where_the_padded_crop_is_black(tiled_worl
         assert row["sat_real_fraction"] == 1.0
 
 
+@pytest.mark.slow
 def test_the_padded_crop_reports_how_much_is_real_imagery(tiled_world, tmp_path):
     out = tmp_path / "pad"
     run_prepare(tiled_world[0], out, load_config("vigor", overrides=PANO))
@@ -84,6 +85,7 @@ def test_the_padded_crop_reports_how_much_is_real_imagery(tiled_world, tmp_path)
         assert row["sat_real_fraction"] == pytest.approx((640 * 0.100817 / 75.6) ** 2, abs=1e-3)  # 72.7 %
 
 
+@pytest.mark.slow
 def test_fg2_whole_tile_fit_is_the_tile_resized_to_the_crop(tiled_world, tmp_path):
     """FG2's satellite input: the 640-px tile resized to 630 px, so the GSD is the city's x 640 / 630."""
     tiled_world = tiled_world[0]

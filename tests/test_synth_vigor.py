@@ -44,6 +44,7 @@ def test_labels_agree_with_true_camera(vigor_world, truth):
         assert abs(float(f[2])) <= 200 and abs(float(f[3])) <= 200  # positive: camera near centre
 
 
+@pytest.mark.slow
 def test_same_seed_same_world(vigor_world, tmp_path):
     from pipeline.synth.vigor_layout import write_vigor_world
 
@@ -95,6 +96,7 @@ def test_smaller_panoramas_show_the_same_world(tmp_path):
         assert np.median(diff) <= 1 and diff.mean() < 4
 
 
+@pytest.mark.slow
 def test_cli_synth_takes_the_test_share_and_panorama_size(tmp_path):
     import subprocess
     import sys

@@ -132,6 +132,7 @@ def test_online_backbone_gives_the_cached_tokens(featured, tiny_models):
         assert cos.mean() > 0.98 and cos.min() > 0.8, (member, cos.mean(), cos.min())
 
 
+@pytest.mark.slow
 def test_train_with_the_online_backbone(small_dataset, tiny_models, tmp_path):
     images_only = small_dataset
     run = subprocess.run([PIPELINE, "train", "--manifest", str(images_only / "manifest.json"), "--config", TINY,
@@ -147,6 +148,7 @@ def test_train_with_the_online_backbone(small_dataset, tiny_models, tmp_path):
     assert run.returncode == 1 and "nowhere" in run.stderr and "DINOv2 weights folder" in run.stderr
 
 
+@pytest.mark.slow
 def test_cli_train_then_evaluate(featured, tmp_path):
     manifest = str(featured / "manifest.json")
     run = subprocess.run([PIPELINE, "train", "--manifest", manifest, "--config", TINY, "--set", "train.epochs=2",
@@ -189,6 +191,7 @@ def test_cli_train_then_evaluate(featured, tmp_path):
     assert len(list((tmp_path / "eval").glob("*.parquet"))) == 8
 
 
+@pytest.mark.slow
 def test_known_orientation_solver_solve_reports_yaw_and_given_keeps_it(featured, tmp_path):
     """model.known_yaw: solve (FG2) fits the full pose for north-aligned input and reports its yaw
     error; given hands the true heading to the solver (no yaw error, as before)."""
@@ -206,6 +209,7 @@ def test_known_orientation_solver_solve_reports_yaw_and_given_keeps_it(featured,
             assert all(r["yaw_err_deg"] < 1e-3 for r in records)
 
 
+@pytest.mark.slow
 def test_rotated_evaluation_runs_dinov2_on_the_pixel_rolled_panorama(featured, tiny_models, tmp_path):
     """Frozen per-key headings; DINOv2 on the rolled pixels (the paper); refused without weights."""
     from pipeline.commands.training import model_inputs
@@ -264,6 +268,7 @@ def _steps_per_epoch(run: Path) -> dict[str, int]:
     return {e: sum(r["epoch"] == e for r in rows) for e in sorted({r["epoch"] for r in rows})}
 
 
+@pytest.mark.slow
 def test_torchrun_splits_the_global_batch_between_ranks(featured, tmp_path):
     """Two CPU ranks (gloo) share the global batch: an epoch takes as many steps as in one process."""
     manifest = str(featured / "manifest.json")
