@@ -47,19 +47,28 @@ def holds(value, urls: set[str]) -> bool:
     return any(isinstance(getattr(value, a, None), str) and getattr(value, a) in urls for a in ("url", "manifest_url"))
 
 
-def trace_command(args: list[str], urls: set[str], package: Path) -> list[tuple[str, str]]:
-    """(module, function) of every place, in first-call order, while ``pipeline ARGS`` runs."""
+def trace_command(args: list[str], urls: set[str], package: Path,
+                  layers: list[list[str]]) -> tuple[list[tuple[str, str]], set[tuple[str, str]]]:
+    """(module, function) of every place, in first-call order, while ``pipeline ARGS`` runs; and every
+    upward call seen meanwhile: (caller module, callee module) of a pipeline function calling one of a
+    higher layer (a callback, or an import inside a function that the contracts would not see)."""
     from pipeline.cli import main
 
     places: dict[tuple[str, str], None] = {}
+    upward: set[tuple[str, str]] = set()
     prefix = str(package)
 
     def tracer(frame, event, _arg):
         if event == "call" and frame.f_code.co_filename.startswith(prefix):
-            code = frame.f_code
+            code, module = frame.f_code, frame.f_globals.get("__name__", "?")
+            caller = frame.f_back
+            if caller is not None and caller.f_code.co_filename.startswith(prefix):
+                source = caller.f_globals.get("__name__", "?")
+                if layer_index(module, layers) < layer_index(source, layers):
+                    upward.add((source, module))
             arguments = [frame.f_locals.get(n) for n in code.co_varnames[: code.co_argcount + code.co_kwonlyargcount]]
             if any(holds(v, urls) for v in arguments):
-                places.setdefault((frame.f_globals.get("__name__", "?"), code.co_qualname), None)
+                places.setdefault((module, code.co_qualname), None)
         return None
 
     sys.settrace(tracer)
@@ -67,15 +76,18 @@ def trace_command(args: list[str], urls: set[str], package: Path) -> list[tuple[
         main(args, standalone_mode=False)
     finally:
         sys.settrace(None)
-    return list(places)
+    return list(places), upward
 
 
-def report(name: str, places: list[tuple[str, str]], layers: list[list[str]]) -> str:
+def report(name: str, traced: tuple[list[tuple[str, str]], set[tuple[str, str]]], layers: list[list[str]]) -> str:
+    places, upward = traced
     indices = [layer_index(m, layers) for m, _ in places]
-    climbs = sum(1 for a, b in zip(indices, indices[1:]) if b < a)
+    climbs = sum(1 for a, b in zip(indices, indices[1:], strict=False) if b < a)
     modules = list(dict.fromkeys(m for m, _ in places))
-    lines = [f"{name}: {len(places)} places in {len(modules)} modules, {climbs} climbs"]
-    lines += [f"  L{i} {m}.{f}" for (m, f), i in zip(places, indices)]
+    edges = ", ".join(f"{a} -> {b}" for a, b in sorted(upward))
+    lines = [f"{name}: {len(places)} places in {len(modules)} modules, {climbs} climbs back along the path; "
+             f"{len(upward)} upward calls{': ' + edges if upward else ''}"]
+    lines += [f"  L{i} {m}.{f}" for (m, f), i in zip(places, indices, strict=True)]
     return "\n".join(lines)
 
 
@@ -84,16 +96,18 @@ def setup(work: Path) -> dict[str, str]:
     def run(*args: str) -> None:
         subprocess.run([sys.executable, "-m", "pipeline", *args], check=True, stdout=subprocess.DEVNULL, cwd=work)
 
+    tokens = ["--set", "dinov2.pano_input=[126,252]", "--set", "dinov2.sat_input=[126,126]"]
     small = ["--set", "source_sizes.pano=[256,512]", "--set", "pano.height=126", "--set", "pano.width=252",
-             "--set", "sat.size=126", "--set", "sat.gsd=0.6", "--set", "dinov2.pano_input=[126,252]",
-             "--set", "dinov2.sat_input=[126,126]"]
+             "--set", "sat.size=126", "--set", "sat.gsd=0.6", *tokens]
+    pairs = ["--set", "pano.height=252", "--set", "pano.width=504", "--set", "sat.size=320", "--set", "sat.gsd=0.24",
+             *tokens]
     run("synth", "--out", "vigor", "--panoramas", "16", "--pano-size", "256x512")
     run("synth", "--layout", "dressd", "--out", "dressd", "--panoramas", "8")
     run("models", "tiny", "--out", "models")
     run("prepare", "--dataset", "vigor", "--root", "vigor", "--out", "ds", "--workers", "1", "--no-progress",
         "--stages", "images,dinov2", "--dinov2", "models/dinov2", *small)
     run("build-cvfm", "--root", "dressd", "--out", "cvfm", "--workers", "1", "--no-progress",
-        "--stages", "images,dinov2", "--dinov2", "models/dinov2", *small)
+        "--stages", "images,dinov2", "--dinov2", "models/dinov2", *pairs)
     return {"vigor": "ds/manifest.json", "cvfm": "cvfm/manifest.json"}
 
 
@@ -116,11 +130,11 @@ def main() -> None:
     train = ["train", "--manifest", manifests["vigor"], "--config", str(tree / "configs/train/quick.yaml"),
              "--out", "run", "--set", "train.max_steps=2", "--set", "stream.batch_size=4"]
     urls = {manifests["vigor"], str(work / manifests["vigor"])}
-    print(report("train", trace_command(train, urls, tree / "pipeline"), layers))
+    print(report("train", trace_command(train, urls, tree / "pipeline", layers), layers))
     predict = ["predict-matches", "--cvfm", manifests["cvfm"], "--checkpoint", "run/last.pt", "--out", "m.parquet",
                "--no-progress"]
     urls = {manifests["cvfm"], str(work / manifests["cvfm"])}
-    print(report("predict-matches", trace_command(predict, urls, tree / "pipeline"), layers))
+    print(report("predict-matches", trace_command(predict, urls, tree / "pipeline", layers), layers))
 
 
 if __name__ == "__main__":

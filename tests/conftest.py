@@ -30,8 +30,6 @@ from pipeline.synth.vigor_layout import write_vigor_world
 @pytest.fixture(scope="session", autouse=True)
 def private_cache(tmp_path_factory):
     """Verification stamps and caches of the tests stay out of the user's home."""
-    import os
-
     os.environ["VIEWBRIDGE_CACHE"] = str(tmp_path_factory.mktemp("vb-cache"))
 
 
