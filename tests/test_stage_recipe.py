@@ -99,3 +99,15 @@ def test_two_stages_that_claim_one_field_are_refused_at_registration():
                          "stream_fields": {"pano": StreamField("p.npy", "uint8")}})
     with pytest.raises(UserError, match="'images' and 'pano_writer' both claim"):
         registry((pano,))
+
+
+def test_each_shipped_stage_flag_is_a_prepare_option():
+    """The weights flags a stage names (``weights_flag``) are the options `prepare` declares."""
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    options = {o for p in main.commands["prepare"].params for o in p.opts}
+    for name in model_stages.stage_names():
+        assert model_stages.model_stage(name).weights_flag in options, name
+    assert "--dinov2" in CliRunner().invoke(main, ["prepare", "--help"]).output
