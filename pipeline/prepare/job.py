@@ -25,7 +25,16 @@ from pipeline.prepare.sources.common import check_complete
 from pipeline.prepare.stage_hashes import config_hash, stage_hash
 from pipeline.settings.console import library_log_level
 from pipeline.storage.atomic import TEMP_TAG, atomic_write
-from pipeline.storage.commits import commit, marker_parts, marker_path, read_marker, shard_path
+from pipeline.storage.commits import (
+    COMMITS,
+    SHARDS,
+    commit,
+    marker_files,
+    marker_parts,
+    marker_path,
+    read_marker,
+    shard_path,
+)
 from pipeline.storage.members import encode_member
 from pipeline.storage.output_guard import check_not_foreign, claim_output, output_lock
 from pipeline.storage.records import BadInput, Sample
@@ -162,8 +171,8 @@ def run_tasks(client, plans: list[ShardPlan], config: dict, out: Path, chash: st
 def clean_output(out: Path) -> None:
     """``--overwrite``: remove what jobs of ours wrote here and nothing else: each commit marker and
     the shard it names (inside ``shards/``), the tables, the manifest; then folders left empty."""
-    shards = (out / "shards").resolve()
-    for path in sorted((out / "_commits").glob("*/*.json")):
+    shards = (out / SHARDS).resolve()
+    for path in marker_files(out):
         marker = read_marker(path)
         parts = marker_parts(marker) if marker is not None else []
         for url in (part.get("url") for part in parts if isinstance(part, dict)):
@@ -173,7 +182,7 @@ def clean_output(out: Path) -> None:
         path.unlink()
     for name in ("manifest.json", "index.parquet", "quarantine.parquet"):
         (out / name).unlink(missing_ok=True)
-    for folder in ("shards", "_commits"):
+    for folder in (SHARDS, COMMITS):
         for sub in sorted((out / folder).glob("**/"), key=lambda p: len(p.parts), reverse=True):
             with contextlib.suppress(OSError):  # not empty: it holds files of someone else's
                 sub.rmdir()
@@ -182,7 +191,7 @@ def clean_output(out: Path) -> None:
 def remove_temp_files(out: Path) -> None:
     """Temporary files of our writers (their names carry ``atomic.TEMP_TAG``) where our jobs write:
     the folder itself, ``_commits/<stage>/`` and ``shards/<stage>/<group>/``; nothing else."""
-    for pattern in (f".*.{TEMP_TAG}-*", f"_commits/*/.*.{TEMP_TAG}-*", f"shards/*/*/.*.{TEMP_TAG}-*"):
+    for pattern in (f".*.{TEMP_TAG}-*", f"{COMMITS}/*/.*.{TEMP_TAG}-*", f"{SHARDS}/*/*/.*.{TEMP_TAG}-*"):
         for p in out.glob(pattern):
             p.unlink(missing_ok=True)
 

@@ -12,15 +12,21 @@ from pathlib import Path
 from pipeline.storage.shards import read_json_object, write_json_atomic
 
 MARKER_KEYS = ("shard", "name", "config_hash", "bytes", "sha256")  # what every marker holds
+SHARDS, COMMITS = "shards", "_commits"  # the output's folders of tar parts and of commit markers
 
 
 def shard_path(stage: str, group: str, name: str) -> str:
     """The tar path (relative to the output) of one stage's shard: ``shards/<stage>/<group>/<name>.tar``."""
-    return f"shards/{stage}/{group}/{name}.tar"
+    return f"{SHARDS}/{stage}/{group}/{name}.tar"
 
 
 def marker_path(out: Path, stage: str, name: str) -> Path:
-    return out / "_commits" / stage / f"{name}.json"
+    return out / COMMITS / stage / f"{name}.json"
+
+
+def marker_files(out: Path, stage: str = "*") -> list[Path]:
+    """The commit marker files in ``out`` (of one stage, or of all), sorted."""
+    return sorted((out / COMMITS).glob(f"{stage}/*.json"))
 
 
 def commit(out: Path, stage: str, name: str, group: str, nsamples: int, config_hash: str, facts: dict,

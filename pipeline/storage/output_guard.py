@@ -23,6 +23,7 @@ import socket
 import time
 from pathlib import Path
 
+from pipeline.storage.commits import marker_files
 from pipeline.storage.shards import read_json_object, write_json_atomic
 from viewbridge.errors import UserError
 
@@ -125,7 +126,7 @@ def check_not_foreign(out: Path, dataset: str, chash: str, source: dict | None =
                               f"{before}); this run reads {source.get('label_folder')} (fingerprint {now}). "
                               "Pass --overwrite to rebuild from these labels, or choose another --out")
     if found is None:
-        marker = next(iter(sorted((out / "_commits" / "images").glob("*.json"))), None)
+        marker = next(iter(marker_files(out, "images")), None)
         found = read_json_object(marker) if marker else None
     if found is None:
         return
