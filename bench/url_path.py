@@ -27,9 +27,11 @@ except ModuleNotFoundError:  # Python 3.10
 
 
 def layers_of(tree: Path) -> list[list[str]]:
-    """The layer contract's layers, top first, each a list of module prefixes."""
-    contract = tomllib.loads((tree / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"][0]
-    return [[m.strip() for m in re.split(r"[|:]", layer)] for layer in contract["layers"]]
+    """The layer contract's layers, top first, each a list of module prefixes (none for a tree from
+    before the contracts: every module is then in one layer, and no climb is counted)."""
+    contracts = tomllib.loads((tree / "pyproject.toml").read_text()).get("tool", {}).get("importlinter", {})
+    layers = next((c["layers"] for c in contracts.get("contracts", []) if c.get("type") == "layers"), [])
+    return [[m.strip() for m in re.split(r"[|:]", layer)] for layer in layers]
 
 
 def layer_index(module: str, layers: list[list[str]]) -> int:
