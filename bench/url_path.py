@@ -18,12 +18,8 @@ import argparse
 import re
 import subprocess
 import sys
+import tomllib  # Python 3.11+, like the test suite's layer check
 from pathlib import Path
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    tomllib = None
 
 
 def layers_of(tree: Path) -> list[list[str]]:
