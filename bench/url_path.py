@@ -18,8 +18,9 @@ import argparse
 import re
 import subprocess
 import sys
-import tomllib  # Python 3.11+, like the test suite's layer check
 from pathlib import Path
+
+import tomllib  # Python 3.11+, like the test suite's layer check
 
 
 def layers_of(tree: Path) -> list[list[str]]:
