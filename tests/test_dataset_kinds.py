@@ -60,7 +60,7 @@ def test_a_new_dataset_is_one_description(monkeypatch):
     """A second correspondence dataset over the DReSS-D layout: its builder, its source and the summary's
     full-size estimate come from its row alone."""
     monkeypatch.setitem(datasets.DATASETS, "cvfm_hard", DatasetKind(
-        "cvfm_hard", "dressd", "build-cvfm", 1_000, "the 1,000 hard pairs", correspondence=True))
+        "cvfm_hard", "dressd", "build-cvfm", 1_000, "the {n} hard pairs", correspondence=True))
     assert builder_for("cvfm_hard") is build_cvfm_members
     assert source_of("cvfm_hard") is SOURCES["dressd"]
 

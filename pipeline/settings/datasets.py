@@ -19,15 +19,20 @@ class DatasetKind:
     layout: str  # the source layout it reads (pipeline/prepare/sources) and that `synth --layout` writes
     command: str  # the command that builds it: "prepare" (``--dataset name``) or "build-cvfm"
     full_size: int | None = None  # samples of the full dataset; None where no count is published
-    full_size_text: str = ""  # the full size in words, for the report ("VIGOR's 105,214 panoramas")
+    full_size_words: str = ""  # whose samples they are, "{n}" standing for the size ("VIGOR's {n} panoramas")
     correspondence: bool = False  # samples carry correspondence fields (``cvfm.npz``): the matching benchmark
+
+    @property
+    def full_size_text(self) -> str:
+        """The full size in words, for the report and the summary ("VIGOR's 105,214 panoramas")."""
+        return self.full_size_words.format(n=f"{self.full_size:,}") if self.full_size else ""
 
 
 DATASETS: dict[str, DatasetKind] = {kind.name: kind for kind in (
-    DatasetKind("vigor", "vigor", "prepare", 105_214, "VIGOR's 105,214 panoramas"),
+    DatasetKind("vigor", "vigor", "prepare", 105_214, "VIGOR's {n} panoramas"),
     DatasetKind("dressd", "dressd", "prepare"),
     # CVFM pairs are DReSS-D pairs with correspondence fields (the paper's abstract: 32,509 pairs)
-    DatasetKind("cvfm", "dressd", "build-cvfm", 32_509, "the paper's 32,509 CVFM pairs", correspondence=True),
+    DatasetKind("cvfm", "dressd", "build-cvfm", 32_509, "the paper's {n} CVFM pairs", correspondence=True),
 )}
 PREPARE_DATASETS = tuple(name for name, kind in DATASETS.items() if kind.command == "prepare")
 LAYOUTS = tuple(dict.fromkeys(kind.layout for kind in DATASETS.values()))
